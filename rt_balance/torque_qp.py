@@ -27,15 +27,22 @@ from the previous point with zero duals.
 When proxsuite does not return a finite point that meets every row, the
 exact projection of ``u_des`` onto the polytope is computed instead by
 enumerating the active sets of at most ``nu`` rows (``sum_k C(2 nu + 6, k)``
-small solves: 56 for two joints), and the fallback is counted. If the limits
+small solves: 56 for two joints, batched by size: about 0.2 ms), and the
+fallback is counted. If the limits
 admit no torque, the end-of-step rows are dropped first (status
 ``"end_infeasible"``); if even the rows at the estimate admit none, the command
 keeps the torque box and puts the centre of pressure as near the sole as the
 box allows (``"infeasible"``).
+
+Cost (the step's budget is 0.5 ms p99): the three robot calls that linearise
+the ankle force at the estimate and at the end of the step take most of a
+solve; the rows, checks and bookkeeping around proxsuite use plain floats,
+which for a handful of torques are several times faster than small arrays.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -45,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 import proxsuite
 
-from rt_balance.robot import Robot
+from rt_balance.robot import Foot, Robot
 from rt_balance.trajopt.problem import F_Z_MIN
 
 __all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "limit_names"]
@@ -114,25 +121,9 @@ def foot_rows(
         A (3, nu) and b (3,).
     """
     d = robot.ankle_force_derivatives(x, u_prev, p, r)
-    return _rows(robot, d.f if f_offset is None else d.f + f_offset, d.du, u_prev, cop_margin)
-
-
-def _rows(
-    robot: Robot, f: np.ndarray, du: np.ndarray, u_prev: np.ndarray, cop_margin: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Rows A u <= b of the foot for the affine force ``f + du (u - u_prev)``."""
-    foot = robot.foot
-    h = foot.ankle_height
-    toe, heel = foot.toe - cop_margin, foot.heel + cop_margin
-    # f(u) = c + du u with c = f - du u_prev; moment(u) = tau_a - h f_x(u).
-    c = f - du @ u_prev
-    e0 = np.zeros(robot.nu)
-    e0[0] = 1.0
-    moment_a = e0 - h * du[0]
-    moment_c = -h * c[0]
-    A = np.stack((moment_a - toe * du[1], heel * du[1] - moment_a, -du[1]))
-    b = np.array([toe * c[1] - moment_c, moment_c - heel * c[1], c[1] - F_Z_MIN])
-    return A, b
+    f = d.f if f_offset is None else d.f + f_offset
+    A, b = _rows(robot.foot, f.tolist(), d.du.tolist(), _floats(u_prev), cop_margin)
+    return np.array(A), np.array(b)
 
 
 def foot_rows_end(
@@ -154,10 +145,66 @@ def foot_rows_end(
     Returns:
         A (3, nu) and b (3,), rows as in :func:`foot_rows`.
     """
+    f, du = _end_force(robot, x, u_prev, p, r)
+    if f_offset is not None:
+        f = f + f_offset
+    A, b = _rows(robot.foot, f.tolist(), du.tolist(), _floats(u_prev), cop_margin)
+    return np.array(A), np.array(b)
+
+
+def _end_force(
+    robot: Robot, x: np.ndarray, u_prev: np.ndarray, p: float, r: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ankle force (2,) [N] at ``x1 = f(x, u_prev)`` and its total derivative (2, nu) in u."""
     step = robot.step_derivatives(x, u_prev, p, r)
     d = robot.ankle_force_derivatives(step.x_next, u_prev, p, r)
-    f = d.f if f_offset is None else d.f + f_offset
-    return _rows(robot, f, d.dx @ step.fu + d.du, u_prev, cop_margin)
+    return d.f, d.dx @ step.fu + d.du
+
+
+def _floats(v: np.ndarray) -> list[float]:
+    """A (n,) array as n plain floats."""
+    return np.asarray(v, dtype=float).tolist()
+
+
+def _finite(v: object, n: int) -> list[float] | None:
+    """``v`` as n plain floats, or None if it has another shape or a non-finite value."""
+    a = np.asarray(v, dtype=float)
+    if a.shape != (n,):
+        return None
+    values = a.tolist()
+    return values if math.isfinite(sum(values)) else None
+
+
+def _dot(a: list[float], b: list[float]) -> float:
+    """Dot product of two short lists of floats."""
+    return sum([x * y for x, y in zip(a, b, strict=True)])
+
+
+def _rows(
+    foot: Foot, f: list[float], du: list[list[float]], u_prev: list[float], cop_margin: float
+) -> tuple[list[list[float]], list[float]]:
+    """Rows A u <= b of the foot for the affine force ``f + du (u - u_prev)``.
+
+    ``f`` (2,) [N], ``du`` (2, nu) [N / N m], ``u_prev`` (nu,) [N m], all plain
+    floats (for a handful of torques several times faster than small arrays).
+    Returns A as 3 lists of nu floats and b as 3 floats.
+    """
+    h = foot.ankle_height
+    toe, heel = foot.toe - cop_margin, foot.heel + cop_margin
+    dfx, dfz = du
+    # f(u) = c + du u with c = f - du u_prev; moment(u) = tau_a - h f_x(u).
+    cx = f[0] - _dot(dfx, u_prev)
+    cz = f[1] - _dot(dfz, u_prev)
+    moment_a = [-h * d for d in dfx]
+    moment_a[0] += 1.0
+    moment_c = -h * cx
+    A = [
+        [m - toe * d for m, d in zip(moment_a, dfz, strict=True)],
+        [heel * d - m for m, d in zip(moment_a, dfz, strict=True)],
+        [-d for d in dfz],
+    ]
+    b = [toe * cz - moment_c, moment_c - heel * cz, cz - F_Z_MIN]
+    return A, b
 
 
 def limit_names(robot: Robot) -> tuple[str, ...]:
@@ -221,6 +268,8 @@ class TorqueQP:
         self._C = np.vstack((np.eye(nu), np.zeros((6, nu))))
         self._lower = np.concatenate((-robot.u_max, np.full(6, -_INF)))
         self._upper = np.concatenate((robot.u_max, np.zeros(6)))
+        self._u_max = robot.u_max.tolist()
+        self._r_max = float(robot.lengths[robot.push_link])
         self.fallbacks = 0
         self.solves = 0
         self.stale_warm_starts = 0
@@ -262,59 +311,77 @@ class TorqueQP:
         t0 = time.perf_counter()
         self.solves += 1
         robot = self.robot
-        u_max = robot.u_max
-        u_des = np.asarray(u_des, dtype=float)
-        u_prev = np.asarray(u_prev, dtype=float)
-        if u_prev.shape != (robot.nu,) or not math.isfinite(sum(u_prev.tolist())):
-            u_prev = np.zeros(robot.nu)
-        u_prev = np.minimum(np.maximum(u_prev, -u_max), u_max)
-        bad = u_des.shape != (robot.nu,) or not math.isfinite(sum(u_des.tolist()))
-        if bad:
-            u_des = u_prev.copy()
+        nu = robot.nu
+        u_max = self._u_max
+        prev = _finite(u_prev, nu) or [0.0] * nu
+        prev = [min(max(v, -m), m) for v, m in zip(prev, u_max, strict=True)]
+        des = _finite(u_des, nu)
+        bad = des is None
+        if des is None:
+            des = list(prev)
         try:
-            r_hat = min(max(float(r_hat), 0.0), float(robot.lengths[robot.push_link]))
+            r_hat = min(max(float(r_hat), 0.0), self._r_max)
             x_hat = np.asarray(x_hat, dtype=float)
             p_hat = float(p_hat)
-            d0 = robot.ankle_force_derivatives(x_hat, u_prev, p_hat, r_hat)
+            u_lin = np.array(prev)
+            d0 = robot.ankle_force_derivatives(x_hat, u_lin, p_hat, r_hat)
+            f0 = d0.f.tolist()
+            measured = None if f_measured is None else _finite(f_measured, 2)
             offset = None
-            if f_measured is not None:
-                f_measured = np.asarray(f_measured, dtype=float)
-                if f_measured.shape == (2,) and math.isfinite(float(f_measured.sum())):
-                    offset = f_measured - d0.f
-            f0 = d0.f if offset is None else f_measured
-            A0, b0 = _rows(robot, f0, d0.du, u_prev, self.cop_margin)
+            if measured is not None:
+                offset = [m - f for m, f in zip(measured, f0, strict=True)]
+                f0 = measured
+            A, b = _rows(robot.foot, f0, d0.du.tolist(), prev, self.cop_margin)
             if self.end_rows:
-                A1, b1 = foot_rows_end(robot, x_hat, u_prev, p_hat, r_hat, self.cop_margin, offset)
+                f_end, du_end = _end_force(robot, x_hat, u_lin, p_hat, r_hat)
+                f1 = f_end.tolist()
+                if offset is not None:
+                    f1 = [f + o for f, o in zip(f1, offset, strict=True)]
+                A1, b1 = _rows(robot.foot, f1, du_end.tolist(), prev, self.cop_margin)
             else:
-                A1, b1 = A0, b0
+                A1, b1 = A, b
         except (ValueError, TypeError):
-            return self._finish(self._nominal(u_des), "bad_input", True, None, None, t0)
-        A, b = np.vstack((A0, A1)), np.concatenate((b0, b1))
-        if not math.isfinite(float(A.sum() + b.sum())):
-            return self._finish(self._nominal(u_des), "bad_input", True, None, None, t0)
+            return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
+        A, b = A + A1, b + b1
+        if not math.isfinite(sum(map(sum, A)) + sum(b)):
+            return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
         t = self.tightening
-        if np.all(np.abs(u_des) <= u_max - t) and np.all(A @ u_des <= b - t):
+        if all(abs(v) <= m - t for v, m in zip(des, u_max, strict=True)) and all(
+            _dot(row, des) <= bi - t for row, bi in zip(A, b, strict=True)
+        ):
             # Already inside every limit: u_des is the minimiser.
-            return self._finish(u_des.copy(), "bad_input" if bad else "solved", bad, A, b, t0)
-        u, status = self._proxsuite(u_des, A, b)
+            return self._finish(des, "bad_input" if bad else "solved", bad, A, b, t0)
+        u, status = self._proxsuite(des, A, b)
         if bad:
             status = "bad_input"
         if status == "solved":
             return self._finish(u, status, False, A, b, t0)
-        u, feasible = _project(u_des, A, b - t, u_max - t)
+        G, h = np.array(A), np.array(b) - t
+        box = np.array(u_max) - t
+        projected, feasible = _project(np.array(des), G, h, box)
         if not feasible:
-            u, feasible = _project(u_des, A0, b0 - t, u_max - t)
+            projected, feasible = _project(np.array(des), G[:3], h[:3], box)
             status = "end_infeasible" if feasible else "infeasible"
-        return self._finish(u, status, True, A, b, t0)
+        return self._finish(projected.tolist(), status, True, A, b, t0)
 
-    def _proxsuite(self, u_des: np.ndarray, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, str]:
-        """Proxsuite's answer and status; ``"violated"`` if it breaks a true row."""
+    def _proxsuite(
+        self, u_des: list[float], A: list[list[float]], b: list[float]
+    ) -> tuple[list[float], str]:
+        """Proxsuite's answer and status; ``"violated"`` if it breaks a true row.
+
+        Args:
+            u_des: (nu,) desired torque [N m]. A, b: the 6 foot rows ``A u <= b``
+                (6 lists of nu floats, 6 floats), before the tightening.
+        """
         nu = self.robot.nu
+        t = self.tightening
+        box = [m - t for m in self._u_max]
+        b_tight = [v - t for v in b]
         self._C[nu:] = A
-        self._upper[:nu] = self.robot.u_max - self.tightening
-        self._lower[:nu] = -self._upper[:nu]
-        self._upper[nu:] = b - self.tightening
-        g = -u_des
+        self._upper[:nu] = box
+        self._lower[:nu] = [-v for v in box]
+        self._upper[nu:] = b_tight
+        g = np.array([-v for v in u_des])
         qp = self._qp
         if self._initialised:
             qp.settings.initial_guess = (
@@ -322,7 +389,7 @@ class TorqueQP:
             )
             qp.update(g=g, C=self._C, l=self._lower, u=self._upper)
             qp.solve()
-            if qp.results.info.status == _SOLVED and not self._complementary():
+            if qp.results.info.status == _SOLVED and not self._complementary(A, box, b_tight):
                 # A limit that loosened keeps its old multiplier and proxsuite stops
                 # at once on the stale point: start again from it with zero duals.
                 self.stale_warm_starts += 1
@@ -333,39 +400,49 @@ class TorqueQP:
             qp.init(self._H, g, None, None, self._C, self._lower, self._upper)
             self._initialised = True
             qp.solve()
-        u = qp.results.x.copy()
+        u = qp.results.x.tolist()
         info = qp.results.info.status
         if info != _SOLVED:
             self._initialised = False
             return u, _STATUS.get(info, "max_iter")
-        if not np.all(np.isfinite(u)):
+        if not all(map(math.isfinite, u)):
             self._initialised = False
             return u, "non_finite"
-        if np.any(np.abs(u) > self.robot.u_max) or np.any(A @ u > b):
+        if any(abs(v) > m for v, m in zip(u, self._u_max, strict=True)) or any(
+            _dot(row, u) > bi for row, bi in zip(A, b, strict=True)
+        ):
             return u, "violated"
-        if not self._complementary():
+        if not self._complementary(A, box, b_tight):
             return u, "max_iter"
         return u, "solved"
 
-    def _complementary(self) -> bool:
-        """True if every row with a multiplier is tight (the KKT point is not stale)."""
-        res = self._qp.results
-        cx = self._C @ res.x
-        z = res.z
-        ztol = 1e-7 * (1.0 + float(np.abs(z).max(initial=0.0)))
-        stol = 1e-5
-        upper_ok = (z <= ztol) | (self._upper - cx <= stol)
-        lower_ok = (z >= -ztol) | (cx - self._lower <= stol)
-        return bool(np.all(upper_ok & lower_ok))
+    def _complementary(self, A: list[list[float]], box: list[float], b: list[float]) -> bool:
+        """True if every row with a multiplier is tight (the KKT point is not stale).
 
-    def _nominal(self, u_des: np.ndarray) -> np.ndarray:
+        Args:
+            A: The foot rows (6 lists of nu floats). box: (nu,) the box bound and
+                b: (6,) the foot bounds, both as given to proxsuite.
+        """
+        res = self._qp.results
+        x, z = res.x.tolist(), res.z.tolist()
+        ztol = 1e-7 * (1.0 + max(map(abs, z), default=0.0))
+        stol = 1e-5
+        nu = len(box)
+        rows = [(x[i], box[i], -box[i]) for i in range(nu)]
+        rows += [(_dot(row, x), bi, -_INF) for row, bi in zip(A, b, strict=True)]
+        return all(
+            (zi <= ztol or upper - cx <= stol) and (zi >= -ztol or cx - lower <= stol)
+            for zi, (cx, upper, lower) in zip(z, rows, strict=True)
+        )
+
+    def _nominal(self, u_des: list[float]) -> list[float]:
         """A command for an estimate the foot rows cannot be built at.
 
         The box, with the ankle torque inside what the sole carries standing still.
         """
         foot = self.robot.foot
         weight = self.robot.total_mass * self.robot.g
-        u = np.clip(u_des, -self.robot.u_max, self.robot.u_max)
+        u = [min(max(v, -m), m) for v, m in zip(u_des, self._u_max, strict=True)]
         lo = (foot.heel + self.cop_margin) * weight * 0.5
         hi = (foot.toe - self.cop_margin) * weight * 0.5
         u[0] = min(max(u[0], lo), hi)
@@ -373,44 +450,48 @@ class TorqueQP:
 
     def _finish(
         self,
-        u: np.ndarray,
+        u: list[float],
         status: str,
         fallback: bool,
-        A: np.ndarray | None,
-        b: np.ndarray | None,
+        A: list[list[float]] | None,
+        b: list[float] | None,
         t0: float,
     ) -> QpResult:
-        u_max = self.robot.u_max
-        if not math.isfinite(sum(u.tolist())):
-            u = np.where(np.isfinite(u), u, 0.0)
-        u = np.minimum(np.maximum(u, -u_max), u_max)
+        """The result for the command ``u`` (nu floats): made finite, clipped, limits named."""
+        u_max = self._u_max
+        nu = len(u_max)
+        u = [min(max(v, -m), m) if math.isfinite(v) else 0.0 for v, m in zip(u, u_max, strict=True)]
         tol = 10.0 * self.tightening + 1e-9
-        active = [
-            *(self.names[i] for i in range(self.robot.nu) if u[i] >= u_max[i] - tol),
-            *(
-                self.names[self.robot.nu + i]
-                for i in range(self.robot.nu)
-                if u[i] <= -u_max[i] + tol
-            ),
-        ]
+        names = self.names
+        active = [names[i] for i in range(nu) if u[i] >= u_max[i] - tol]
+        active += [names[nu + i] for i in range(nu) if u[i] <= -u_max[i] + tol]
         if A is not None and b is not None:
-            slack = b - A @ u
             active += [
-                self.names[2 * self.robot.nu + i] for i in range(slack.size) if slack[i] <= tol
+                names[2 * nu + i]
+                for i, (row, bi) in enumerate(zip(A, b, strict=True))
+                if bi - _dot(row, u) <= tol
             ]
         if fallback:
             self.fallbacks += 1
             log.debug("torque QP fell back (%s)", status)
-        return QpResult(u, status, fallback, tuple(active), time.perf_counter() - t0)
+        return QpResult(np.array(u), status, fallback, tuple(active), time.perf_counter() - t0)
+
+
+@functools.cache
+def _subsets(n: int, k: int) -> np.ndarray:
+    """Every k-subset of ``range(n)`` in :func:`itertools.combinations` order, (C(n, k), k)."""
+    return np.array(list(itertools.combinations(range(n), k)), dtype=np.intp).reshape(-1, k)
 
 
 def _project(
     u_des: np.ndarray, A: np.ndarray, b: np.ndarray, u_max: np.ndarray
 ) -> tuple[np.ndarray, bool]:
-    """Exact Euclidean projection of u_des onto ``{|u| <= u_max, A u <= b}``.
+    """Exact Euclidean projection of u_des (nu,) onto ``{|u| <= u_max, A u <= b}``.
 
     The projection lies on the affine set of some linearly independent subset of
-    at most nu active rows: try each, keep the feasible candidate nearest u_des.
+    at most nu active rows: try each (all subsets of one size in one batch of
+    small solves), keep the feasible candidate nearest u_des (the first in
+    :func:`itertools.combinations` order on a tie).
 
     Returns:
         The projection and True, or (no point meets every row) a best effort
@@ -419,24 +500,22 @@ def _project(
     nu = u_des.size
     G = np.vstack((np.eye(nu), -np.eye(nu), A))
     h = np.concatenate((u_max, u_max, b))
-    best, best_dist = None, math.inf
     scale = 1e-9 * (1.0 + np.abs(h))
-    for k in range(nu + 1):
-        for rows in itertools.combinations(range(G.shape[0]), k):
-            if k:
-                Gs, hs = G[list(rows)], h[list(rows)]
-                gram = Gs @ Gs.T
-                if np.linalg.cond(gram) > 1e12:
-                    continue
-                cand = u_des - Gs.T @ np.linalg.solve(gram, Gs @ u_des - hs)
-            else:
-                cand = u_des
-            if np.all(G @ cand <= h + scale):
-                dist = float(np.sum((cand - u_des) ** 2))
-                if dist < best_dist:
-                    best, best_dist = cand, dist
-    if best is not None:
-        return np.clip(best, -u_max, u_max), True
+    candidates = [u_des[None, :]]
+    for k in range(1, nu + 1):
+        rows = _subsets(G.shape[0], k)
+        Gs, hs = G[rows], h[rows]
+        gram = Gs @ Gs.transpose(0, 2, 1)
+        keep = ~(np.linalg.cond(gram) > 1e12)
+        if keep.any():
+            Gs = Gs[keep]
+            lam = np.linalg.solve(gram[keep], (Gs @ u_des - hs[keep])[..., None])
+            candidates.append(u_des - (Gs.transpose(0, 2, 1) @ lam)[..., 0])
+    cand = np.concatenate(candidates)
+    feasible = np.all(cand @ G.T <= h + scale, axis=1)
+    if feasible.any():
+        dist = np.where(feasible, np.sum((cand - u_des) ** 2, axis=1), np.inf)
+        return np.clip(cand[int(np.argmin(dist))], -u_max, u_max), True
     return _least_violation(u_des, A, b, u_max), False
 
 
@@ -447,7 +526,7 @@ def _least_violation(
 
     Minimises ``max_i (A u - b)_i`` over the box as a small LP solved by trying
     every vertex of the arrangement (the optimum of an LP in nu + 1 variables sits
-    where nu + 1 of its constraints are tight).
+    where nu + 1 of its constraints are tight), all vertices in one batch.
     """
     nu = u_des.size
     # Variables (u, s): minimise s s.t. A u - s <= b, |u| <= u_max.
@@ -459,15 +538,14 @@ def _least_violation(
         )
     )
     h = np.concatenate((b, u_max, u_max))
-    best, best_s = (
-        np.clip(u_des, -u_max, u_max),
-        float(np.max(A @ np.clip(u_des, -u_max, u_max) - b)),
-    )
-    for rows in itertools.combinations(range(G.shape[0]), nu + 1):
-        Gs = G[list(rows)]
-        if abs(np.linalg.det(Gs)) < 1e-12:
-            continue
-        v = np.linalg.solve(Gs, h[list(rows)])
-        if np.all(G @ v <= h + 1e-9) and v[-1] < best_s:
-            best, best_s = v[:nu], float(v[-1])
+    start = np.clip(u_des, -u_max, u_max)
+    best, best_s = start, float(np.max(A @ start - b))
+    rows = _subsets(G.shape[0], nu + 1)
+    rows = rows[~(np.abs(np.linalg.det(G[rows])) < 1e-12)]
+    if rows.shape[0]:
+        v = np.linalg.solve(G[rows], h[rows][..., None])[..., 0]
+        better = np.all(v @ G.T <= h + 1e-9, axis=1) & (v[:, -1] < best_s)
+        if better.any():
+            i = np.flatnonzero(better)
+            best = v[i[int(np.argmin(v[i, -1]))], :nu]
     return np.clip(best, -u_max, u_max)
