@@ -27,6 +27,7 @@ never sees half a file and an interrupted write leaves the old one intact.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import json
 import logging
@@ -262,7 +263,7 @@ class TrajectoryLibrary:
         sqrt_w = np.sqrt(weights)
         offsets = self.arrays["offsets"]
         xs = self.arrays["xs"]
-        self._p_edges: list[np.ndarray] = []
+        self._p_edges: list[list[float]] = []
         self._cells: list[list[tuple[np.ndarray, np.ndarray]]] = []
         for r in r_mid:
             in_row = (region[:, 2] <= r) & (r <= region[:, 3])
@@ -276,9 +277,12 @@ class TrajectoryLibrary:
                         [np.argmin(np.abs(self.arrays["push"][in_row, 0] - p))]
                     ]
                 knots = np.concatenate([self._search_knots(t) for t in members])
-                cells.append((knots, np.ascontiguousarray(xs[knots] * sqrt_w)))
-            self._p_edges.append(p_edges)
+                # (nx, n) scaled knots, one row per state component: the distance
+                # is then nx vector operations over the cell's knots.
+                cells.append((knots, np.ascontiguousarray((xs[knots] * sqrt_w).T)))
+            self._p_edges.append(p_edges.tolist())
             self._cells.append(cells)
+        self._r_edges_list = self._r_edges.tolist()
         self._sqrt_w = sqrt_w
         self._knot_traj = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
 
@@ -304,10 +308,10 @@ class TrajectoryLibrary:
         return int(self.arrays["push"].shape[0])
 
     def _cell(self, p_hat: float, r_hat: float) -> tuple[np.ndarray, np.ndarray]:
-        row = int(np.searchsorted(self._r_edges, r_hat, side="right")) - 1
+        """The cell holding the push: its knot indices (n,) and scaled knots (nx, n)."""
+        row = bisect.bisect_right(self._r_edges_list, r_hat) - 1
         row = min(max(row, 0), len(self._cells) - 1)
-        edges = self._p_edges[row]
-        cell = int(np.searchsorted(edges, p_hat, side="right")) - 1
+        cell = bisect.bisect_right(self._p_edges[row], p_hat) - 1
         cell = min(max(cell, 0), len(self._cells[row]) - 1)
         return self._cells[row][cell]
 
@@ -323,8 +327,11 @@ class TrajectoryLibrary:
             x_hat: (nx,) state estimate. p_hat: push estimate [N]. r_hat: its location [m].
         """
         knots, scaled = self._cell(p_hat, r_hat)
-        diff = scaled - x_hat * self._sqrt_w
-        i = int(knots[np.einsum("ij,ij->i", diff, diff).argmin()])
+        y = (x_hat * self._sqrt_w).tolist()
+        dist = (scaled[0] - y[0]) ** 2
+        for j in range(1, len(y)):
+            dist += (scaled[j] - y[j]) ** 2
+        i = int(knots[dist.argmin()])
         traj = int(self._knot_traj[i])
         a = self.arrays
         return Lookup(traj, i - int(a["offsets"][traj]), a["xs"][i], a["us"][i], a["K"][i])
