@@ -8,12 +8,17 @@ steps timed are the ones the controller really meets: transients, active
 limits, settled standing. Only the controller's own work is timed (and, in the
 second run, the recorder's ``log_step``); the simulator is not. Beside the wall
 time, the thread's CPU time of each step is reported: on a shared machine the
-wall-time p99 measures the other jobs' time slices as much as the step.
+wall-time p99 measures the other jobs' time slices as much as the step. The
+step less its EKF is reported too (the EKF has its own benchmark and budget).
+Both runs sit inside :func:`rt_balance.loop.quiet_gc`, as the loop's do; the
+garbage collections that still ran while timing are counted, with their
+longest pause.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import tempfile
 import time
@@ -25,6 +30,7 @@ from _timing import table
 import rt_balance as rb
 from rt_balance.controllers import BalanceController
 from rt_balance.library.store import TrajectoryLibrary
+from rt_balance.loop import quiet_gc
 from rt_balance.plant import PushProfile, SimulatedRobot
 from rt_balance.recording import Recording
 
@@ -54,6 +60,37 @@ def bench(
     rec = Recording(robot, record, info="benchmark") if record is not None else None
     times = np.empty(steps)
     cpu = np.empty(steps)
+    pauses: list[float] = []
+    started = [0.0]
+
+    def gc_pause(phase: str, _info: dict) -> None:
+        if phase == "start":
+            started[0] = time.perf_counter()
+        else:
+            pauses.append(time.perf_counter() - started[0])
+
+    with quiet_gc():
+        gc.callbacks.append(gc_pause)
+        _closed_loop(robot, ctrl, rec, times, cpu)
+        gc.callbacks.remove(gc_pause)
+    if rec is not None:
+        rec.close()
+    out = {name: np.array(v) for name, v in parts.items()}
+    out["controller step"] = times
+    out["cpu"] = cpu
+    out["gc"] = np.array(pauses)
+    return out
+
+
+def _closed_loop(
+    robot: rb.Robot,
+    ctrl: BalanceController,
+    rec: Recording | None,
+    times: np.ndarray,
+    cpu: np.ndarray,
+) -> None:
+    """Fill times and cpu [s] (steps,) with episodes of the 42 N head push."""
+    steps = times.size
     k = 0
     seed = 0
     while k < steps:
@@ -76,12 +113,6 @@ def bench(
             z = sim.apply(u)
             if sim.fallen:
                 break
-    if rec is not None:
-        rec.close()
-    out = {name: np.array(v) for name, v in parts.items()}
-    out["controller step"] = times
-    out["cpu"] = cpu
-    return out
 
 
 def main() -> None:
@@ -102,6 +133,7 @@ def main() -> None:
         ("library lookup", plain["library lookup"]),
         ("torque QP", plain["torque QP"]),
         ("controller step (EKF, lookup, eq. 7, QP)", plain["controller step"]),
+        ("controller step less the EKF", plain["controller step"] - plain["EKF step"]),
         ("controller step + recording", recorded["controller step"]),
         ("controller step, CPU time", plain["cpu"]),
         ("controller step + recording, CPU time", recorded["cpu"]),
@@ -114,6 +146,10 @@ def main() -> None:
     }
     print(f"library: {library.size} trajectories; load average {os.getloadavg()[0]:.2f}")
     print(table(rows, unit="us", goals=goals))
+    for name, run in (("plain", plain), ("with recording", recorded)):
+        pauses = run["gc"]
+        longest = f", longest {pauses.max() * 1e6:.0f} us" if pauses.size else ""
+        print(f"garbage collections while timing ({name}): {pauses.size}{longest}")
 
 
 if __name__ == "__main__":

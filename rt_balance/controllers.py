@@ -229,19 +229,24 @@ class _Base:
             u_des, traj, knot = self.u_prev.copy(), -1, -1
             x_bar, u_bar = np.full(self.robot.nx, math.nan), np.full(self.robot.nu, math.nan)
         nq = self.robot.nq
-        used = np.asarray(getattr(est, "used", np.zeros(self.nz, dtype=bool)), dtype=bool)
-        f_measured = z[nq:] if used.shape == (self.nz,) and used[nq:].all() else None
+        used = getattr(est, "used", None)
+        if used is None:  # an estimator that does not say: the measured force is not trusted
+            used, f_measured = np.ones(self.nz, dtype=bool), None
+        else:
+            used = np.asarray(used, dtype=bool)
+            trusted = used.shape == (self.nz,) and all(used[nq:].tolist())
+            f_measured = z[nq:] if trusted else None
         res: QpResult = self.qp.solve(u_des, x_hat, p_hat, r_hat, self.u_prev, f_measured)
         u = res.u
         self.last = StepInfo(
             self.k,
             z,
-            np.asarray(x_hat, dtype=float).copy(),
-            np.asarray(est.P_diag, dtype=float).copy(),
+            np.array(x_hat, dtype=float),
+            np.array(est.P_diag, dtype=float),
             p_hat,
             r_hat,
             float(getattr(est, "nis", math.nan)),
-            np.asarray(getattr(est, "used", np.ones(self.nz, dtype=bool)), dtype=bool),
+            used,
             int(getattr(est, "dropped", 0)),
             int(getattr(est, "gated", 0)),
             bool(getattr(est, "reinitialised", False)),
@@ -283,7 +288,9 @@ class _Base:
                 "step %d: the estimator failed (%s); keeping its last estimate", self.k, err
             )
             return self._estimate
-        if not math.isfinite(float(np.sum(est.x)) + float(est.p) + float(est.r)):
+        if not math.isfinite(
+            sum(np.asarray(est.x, dtype=float).tolist()) + float(est.p) + float(est.r)
+        ):
             self.estimator_failures += 1
             return self._estimate
         self._estimate = est
@@ -335,9 +342,7 @@ class BalanceController(_Base):
         self.library = library
         self.continuity = continuity
         nq = robot.nq
-        self._weights = np.concatenate(
-            (np.full(nq, STATE_WEIGHTS_ANGLE), np.full(robot.nx - nq, STATE_WEIGHTS_VELOCITY))
-        )
+        self._weights = [STATE_WEIGHTS_ANGLE] * nq + [STATE_WEIGHTS_VELOCITY] * (robot.nx - nq)
         super().__init__(robot, use_truth=use_truth, estimator=estimator, qp=qp)
 
     def _reset_law(self) -> None:
@@ -352,14 +357,19 @@ class BalanceController(_Base):
         if self.continuity is not None and traj == self._last[0]:
             xs, us, gains = self.library.trajectory(traj)
             nxt = min(self._last[1] + 1, len(us) - 1)
-            w = self._weights
-            d_next = float(w @ (xs[nxt] - x_hat) ** 2)
-            d_closest = float(w @ (x_bar - x_hat) ** 2)
+            x = x_hat.tolist()
+            d_next = _weighted_distance(self._weights, xs[nxt].tolist(), x)
+            d_closest = _weighted_distance(self._weights, x_bar.tolist(), x)
             if d_next <= self.continuity * d_closest + 1e-4:
                 knot, x_bar, u_bar, K_bar = nxt, xs[nxt], us[nxt], gains[nxt]
         self._last = (traj, knot)
         u_des = u_bar - K_bar @ (x_hat - x_bar)
         return u_des, traj, knot, x_bar, u_bar
+
+
+def _weighted_distance(w: list[float], a: list[float], b: list[float]) -> float:
+    """``sum_i w_i (a_i - b_i)^2`` over plain floats (D' of the lookup, nx terms)."""
+    return sum([wi * (ai - bi) ** 2 for wi, ai, bi in zip(w, a, b, strict=True)])
 
 
 class LqrGainScheduling(_Base):

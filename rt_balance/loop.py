@@ -12,15 +12,25 @@ u(k) for one period and gives z(k + 1). Two clocks:
 
 Per step it measures the controller's compute time, the whole cycle's time
 (with the recording) and, on the real-time clock, the slack to the deadline.
+
+Garbage collector: the loop runs inside :func:`quiet_gc`. Python's cyclic
+collector otherwise walks every tracked object alive (the model, the library,
+the imported modules with rerun: about 6.5e4 objects, 15 to 25 ms here) in each
+full collection, which lands on whichever step triggers it. Frozen before the loop, those
+objects are left out and a collection scans only what the loop itself made.
+Automatic collection stays on, so cycles made during the run are still freed.
 The total cost of eq. (1) is summed along the run from the truth, with ``x_d``
 the equilibrium of the true push at each step.
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Protocol
@@ -32,7 +42,7 @@ from rt_balance.cost import Cost
 from rt_balance.plant import Backend, Truth
 from rt_balance.robot import Robot
 
-__all__ = ["Recorder", "RunSummary", "run"]
+__all__ = ["Recorder", "RunSummary", "quiet_gc", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -145,6 +155,22 @@ class _CostMeter:
         self.total += float(self.cost.running(truth.x, u, self.target(truth)))
 
 
+@contextlib.contextmanager
+def quiet_gc() -> Iterator[None]:
+    """Keep the cyclic garbage collector's full passes out of a real-time section.
+
+    One full collection, then :func:`gc.freeze` moves every object alive to the
+    permanent generation (collections during the section skip it); on exit
+    :func:`gc.unfreeze` gives them back. Collection stays enabled throughout.
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def run(
     backend: Backend,
     controller: Controller,
@@ -182,28 +208,29 @@ def run(
     meter.prime(backend.truth)
     k = 0
     last_cycle = 0.0
-    deadline = time.perf_counter() + period
-    while k < steps and backend.fallen is None and not backend.done:
-        t0 = time.perf_counter()
-        truth = backend.truth
-        u = controller.step(z, truth)
-        step_times[k] = time.perf_counter() - t0
-        meter.add(truth, u)
-        if recorder is not None and controller.last is not None:
-            slack = deadline - time.perf_counter() if clock == "realtime" else math.nan
-            recorder.log_step(controller.last, truth, k * period, last_cycle, slack)
-        z = backend.apply(u)
-        last_cycle = cycle_times[k] = time.perf_counter() - t0
-        k += 1
-        if clock == "realtime":
-            now = time.perf_counter()
-            slacks.append(deadline - now)
-            if now > deadline:  # late: count the deadlines passed, skip to the next ahead
-                late = math.floor((now - deadline) / period) + 1
-                missed += late
-                deadline += late * period
-            time.sleep(max(deadline - now, 0.0))
-            deadline += period
+    with quiet_gc():
+        deadline = time.perf_counter() + period
+        while k < steps and backend.fallen is None and not backend.done:
+            t0 = time.perf_counter()
+            truth = backend.truth
+            u = controller.step(z, truth)
+            step_times[k] = time.perf_counter() - t0
+            meter.add(truth, u)
+            if recorder is not None and controller.last is not None:
+                slack = deadline - time.perf_counter() if clock == "realtime" else math.nan
+                recorder.log_step(controller.last, truth, k * period, last_cycle, slack)
+            z = backend.apply(u)
+            last_cycle = cycle_times[k] = time.perf_counter() - t0
+            k += 1
+            if clock == "realtime":
+                now = time.perf_counter()
+                slacks.append(deadline - now)
+                if now > deadline:  # late: count the deadlines passed, skip to the next ahead
+                    late = math.floor((now - deadline) / period) + 1
+                    missed += late
+                    deadline += late * period
+                time.sleep(max(deadline - now, 0.0))
+                deadline += period
     return _summary(
         backend,
         controller,
