@@ -45,6 +45,7 @@ __all__ = [
     "Robot",
     "RobotModelError",
     "StepDerivatives",
+    "TrajectoryDerivatives",
 ]
 
 TIME_STEP = 0.01
@@ -124,6 +125,29 @@ class AnkleForceDerivatives:
     du: np.ndarray
     dp: np.ndarray
     dr: np.ndarray
+
+
+@dataclass(frozen=True)
+class TrajectoryDerivatives:
+    """The discrete step and the ankle force along a trajectory, with their Jacobians.
+
+    Knot k holds ``f(x_k, u_k, p_k, r_k)`` of eq. (2) and the ankle force at the
+    same point; both come from one ABA-derivative evaluation per knot.
+
+    Attributes:
+        x_next: (N, nx) the next states.
+        fx: (N, nx, nx) df/dx. fu: (N, nx, nu) df/du.
+        force: (N, 2) ankle force (f_x, f_z) [N].
+        force_x: (N, 2, nx) its Jacobian w.r.t. x. force_u: (N, 2, nu) w.r.t. u.
+
+    """
+
+    x_next: np.ndarray
+    fx: np.ndarray
+    fu: np.ndarray
+    force: np.ndarray
+    force_x: np.ndarray
+    force_u: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -356,6 +380,56 @@ class Robot:
                 row[j] = p * (ox[max(i, j)] - cx)
         return np.array(tau), np.array(w)
 
+    def _push_torque(self, q: np.ndarray, p: float, r: float) -> np.ndarray:
+        """Generalised force ``J_c^T F`` (nq,) [N m] of the push alone (see :meth:`_push_terms`).
+
+        Only the joints' heights enter, ``tau_i = p (o_iz - c_z)``: the cheap
+        version for a rollout, which needs no derivative.
+        """
+        k = self.push_link
+        oz = [self._base[1]]
+        phi = 0.0
+        angles = q.tolist()
+        for j in range(k + 1):
+            phi += angles[j]
+            oz.append(oz[-1] + (self._lengths[j] if j < k else r) * math.cos(phi))
+        cz = oz[-1]
+        return np.array([p * (oz[i] - cz) for i in range(k + 1)] + [0.0] * (self.nq - k - 1))
+
+    def _push_terms_batch(
+        self, q: np.ndarray, p: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_push_terms` for many points at once.
+
+        Args:
+            q: (N, nq) joint angles. p: (N,) pushes [N]. r: (N,) locations [m].
+
+        Returns:
+            tau: (N, nq) ``J_c^T F`` [N m]; w: (N, nq, nq + 2)
+            ``[d tau/dq | d tau/dp | d tau/dr]``.
+        """
+        k, n, N = self.push_link, self.nq, q.shape[0]
+        phi = np.cumsum(q[:, : k + 1], axis=1)
+        sin, cos = np.sin(phi), np.cos(phi)
+        lengths = np.empty((N, k + 1))
+        lengths[:, :k] = self._lengths[:k]
+        lengths[:, k] = r
+        ox = np.zeros((N, k + 2))
+        oz = np.zeros((N, k + 2))
+        ox[:, 1:] = np.cumsum(-lengths * sin, axis=1)
+        oz[:, 1:] = np.cumsum(lengths * cos, axis=1)
+        ox += self._base[0]
+        oz += self._base[1]
+        jx = oz[:, : k + 1] - oz[:, -1:]
+        tau = np.zeros((N, n))
+        w = np.zeros((N, n, n + 2))
+        tau[:, : k + 1] = p[:, None] * jx
+        w[:, : k + 1, n] = jx
+        w[:, : k + 1, n + 1] = -(p * cos[:, k])[:, None]
+        later = np.maximum.outer(np.arange(k + 1), np.arange(k + 1))
+        w[:, : k + 1, : k + 1] = p[:, None, None] * (ox[:, later] - ox[:, -1, None, None])
+        return tau, w
+
     def _push_point(self, q: np.ndarray, r: float) -> np.ndarray:
         """World position (x, z) [m] of the push point at ``r`` on the pushed link."""
         pin.forwardKinematics(self.model, self.data, q)
@@ -474,6 +548,92 @@ class Robot:
         f = self.data.dhg.linear[::2] + np.array([-p, self.total_mass * self.g])
         return AnkleForceDerivatives(
             f, jac[:, :nx], jac[:, nx : nx + nu], jac[:, nx + nu], jac[:, nx + nu + 1]
+        )
+
+    def step_and_force(
+        self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`step` and :meth:`ankle_force` at one point from one ABA call.
+
+        Returns:
+            x_next: (nx,) the next state of eq. (2); f: (2,) the ankle force
+            (f_x, f_z) [N] at (x, u).
+        """
+        self._check_state(x, u, p, r)
+        nq = self.nq
+        q, v = x[:nq], x[nq:]
+        tau = u + self._push_torque(q, p, r) if p else u
+        a = pin.aba(self.model, self.data, q, v, tau)
+        v_next = v + self.T * a
+        pin.centerOfMass(self.model, self.data, q, v, a)
+        acom = self.data.acom[0]
+        m = self.total_mass
+        f = np.array([m * acom[0] - p, m * (acom[2] + self.g)])
+        return np.concatenate((q + self.T * v_next, v_next)), f
+
+    def trajectory_derivatives(
+        self, xs: np.ndarray, us: np.ndarray, push: np.ndarray
+    ) -> TrajectoryDerivatives:
+        """:meth:`step_derivatives` and :meth:`ankle_force_derivatives` at N points.
+
+        One ABA-derivative and one centroidal-derivative evaluation per knot; the
+        push terms and the chain rule run on all knots at once. The Jacobians
+        w.r.t. p and r are left out.
+
+        Args:
+            xs: (N, nx) states. us: (N, nu) torques [N m]. push: (N, 2) ``(p, r)``.
+
+        Raises:
+            ValueError: A shape, a non-finite value or a push off the link.
+        """
+        nq, nx, nu = self.nq, self.nx, self.nu
+        xs = np.ascontiguousarray(xs, dtype=float)
+        us = np.ascontiguousarray(us, dtype=float)
+        push = np.asarray(push, dtype=float)
+        N = xs.shape[0]
+        if xs.shape != (N, nx) or us.shape != (N, nu) or push.shape != (N, 2):
+            raise ValueError(
+                f"need xs (N, {nx}), us (N, {nu}) and push (N, 2), "
+                f"got {xs.shape}, {us.shape} and {push.shape}."
+            )
+        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+            raise ValueError("state or control is not finite.")
+        length = self.lengths[self.push_link]
+        on_link = (push[:, 1] >= 0.0) & (push[:, 1] <= length + 1e-12)
+        if not (np.all(np.isfinite(push)) and np.all(on_link)):
+            raise ValueError(f"every push must be finite and lie on the link (0 to {length} m).")
+        tau_p, w = self._push_terms_batch(xs[:, :nq], push[:, 0], push[:, 1])
+        tau = np.ascontiguousarray(us + tau_p)
+        a = np.empty((N, nq))
+        a_q = np.empty((N, nq, nq))
+        a_v = np.empty((N, nq, nq))
+        minv = np.empty((N, nq, nq))
+        h_q = np.empty((N, 2, nq))
+        h_v = np.empty((N, 2, nq))
+        h_a = np.empty((N, 2, nq))
+        hdot = np.empty((N, 2))
+        model, data = self.model, self.data
+        for k in range(N):
+            q, v = xs[k, :nq], xs[k, nq:]
+            a_q[k], a_v[k], minv[k] = pin.computeABADerivatives(model, data, q, v, tau[k])
+            a[k] = data.ddq
+            _, dq, dv, da = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a[k])
+            h_q[k], h_v[k], h_a[k] = dq[:3:2], dv[:3:2], da[:3:2]
+            hdot[k] = data.dhg.linear[::2]
+        pw = minv @ w
+        jac_a = np.concatenate((a_q + pw[:, :, :nq], a_v, minv), axis=2)
+        jac = self._step_offset[:, : nx + nu] + self._step_scale * np.concatenate(
+            (jac_a, jac_a), axis=1
+        )
+        force_jac = h_a @ jac_a
+        force_jac[:, :, :nq] += h_q
+        force_jac[:, :, nq:nx] += h_v
+        v_next = xs[:, nq:] + self.T * a
+        x_next = np.concatenate((xs[:, :nq] + self.T * v_next, v_next), axis=1)
+        force = hdot + np.stack((-push[:, 0], np.full(N, self.total_mass * self.g)), axis=1)
+        fx, fu = jac[:, :, :nx], jac[:, :, nx:]
+        return TrajectoryDerivatives(
+            x_next, fx, fu, force, force_jac[:, :, :nx], force_jac[:, :, nx:]
         )
 
     def cop(self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0) -> float:

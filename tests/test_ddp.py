@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from rt_balance.robot import Robot
-from rt_balance.trajopt.ddp import DdpSettings, _box_qp, _Ddp, solve_ddp
+from rt_balance.trajopt.ddp import DdpSettings, _Ddp, solve_ddp
 from rt_balance.trajopt.optimal import optimal_trajectory
 from rt_balance.trajopt.problem import Problem, Status
+from rt_balance.trajopt.small_qp import active_set_law, solve_small_qp
 from rt_balance.trajopt.transcription import solve_sqp
 
 
@@ -26,29 +27,94 @@ def head42(robot):
     return problem, sqp, ddp
 
 
-def test_box_qp_matches_brute_force():
+def test_small_qp_matches_brute_force():
+    """The knot QP (a few controls, box and general rows) against every active set."""
     rng = np.random.default_rng(0)
-    for _ in range(200):
+    for _ in range(300):
         n = int(rng.integers(1, 4))
-        A = rng.normal(size=(n, n))
-        H = A @ A.T + 0.1 * np.eye(n)
+        m = int(rng.integers(1, 8))
+        L = rng.normal(size=(n, n))
+        H = L @ L.T + 0.1 * np.eye(n)
         g = rng.normal(size=n) * 3.0
-        lb, ub = -rng.uniform(0.0, 1.0, n), rng.uniform(0.0, 1.0, n)
-        x, free = _box_qp(H, g, lb, ub, np.zeros(n))
-        # Brute force over every active set: the minimiser is the best feasible candidate.
+        A = rng.normal(size=(m, n))
+        b = rng.normal(size=m)
+        sol = solve_small_qp(H, np.linalg.inv(H), g, A, b)
+        # Brute force: the best feasible stationary point over every set of equality rows.
         best = np.inf
-        for sides in itertools.product((None, "lo", "hi"), repeat=n):
-            fixed = np.array([s is not None for s in sides])
-            y = np.where([s == "lo" for s in sides], lb, ub)
-            if (~fixed).any():
-                f = ~fixed
-                y[f] = np.linalg.solve(H[np.ix_(f, f)], -(g[f] + H[np.ix_(f, fixed)] @ y[fixed]))
-            if np.all(y >= lb - 1e-12) and np.all(y <= ub + 1e-12):
-                best = min(best, 0.5 * y @ H @ y + g @ y)
-        assert 0.5 * x @ H @ x + g @ x <= best + 1e-9
-        assert np.all(x >= lb) and np.all(x <= ub)
-        grad = g + H @ x
-        assert np.all(np.abs(grad[free]) < 1e-7)
+        for size in range(n + 1):
+            for rows in itertools.combinations(range(m), size):
+                rows = list(rows)
+                K = np.block([[H, A[rows].T], [A[rows], np.zeros((size, size))]])
+                if abs(np.linalg.det(K)) < 1e-12:
+                    continue
+                y = np.linalg.solve(K, np.concatenate((-g, b[rows])))[:n]
+                if np.all(A @ y <= b + 1e-9):
+                    best = min(best, 0.5 * y @ H @ y + g @ y)
+        if sol is None:
+            assert best == np.inf
+            continue
+        assert np.all(A @ sol.x <= b + 1e-8)
+        assert 0.5 * sol.x @ H @ sol.x + g @ sol.x <= best + 1e-9 * (1.0 + abs(best))
+        assert np.all(sol.lam >= 0.0)
+        # Stationarity with the multipliers of the active rows.
+        grad = H @ sol.x + g + A[sol.active].T @ sol.lam
+        assert np.abs(grad).max() < 1e-7 * (1.0 + np.abs(g).max())
+
+
+def test_active_set_law_keeps_active_rows_as_x_moves():
+    """The working-set gains of eq. (5): the solution's derivative with moving rows."""
+    rng = np.random.default_rng(4)
+    H = np.array([[2.0, 0.3], [0.3, 1.0]])
+    g = np.array([-3.0, 1.0])
+    A = np.array([[1.0, 0.0], [0.5, 1.0], [-1.0, 0.2]])
+    D = rng.normal(size=(3, 4))  # rows move as A u <= b - D dx
+    b = np.array([0.5, 0.4, 2.0])
+    Gq = rng.normal(size=(2, 4))  # the gradient moves as g + Gq' ... : g(dx) = g + Gx dx
+    H_inv = np.linalg.inv(H)
+    sol = solve_small_qp(H, H_inv, g, A, b)
+    assert sol.active.size >= 1
+    free = -H_inv @ np.column_stack((g, Gq))
+    rhs = np.column_stack((b, -D))
+    Y = active_set_law(H_inv, A, free, rhs, sol.active)
+    np.testing.assert_allclose(Y[:, 0], sol.x, atol=1e-12)
+    eps = 1e-6
+    for j in range(4):
+        dx = np.zeros(4)
+        dx[j] = eps
+        moved = solve_small_qp(H, H_inv, g + Gq @ dx, A, b - D @ dx)
+        np.testing.assert_allclose((moved.x - sol.x) / eps, Y[:, 1 + j], atol=1e-6)
+
+
+def test_combined_robot_calls_match_the_per_knot_ones(robot):
+    """One ABA-derivative call per knot for the step and the ankle force, as the separate calls."""
+    rng = np.random.default_rng(5)
+    N = 40
+    xs = np.column_stack(
+        (rng.uniform(robot.q_lower, robot.q_upper, (N, 2)), rng.uniform(-2.0, 2.0, (N, 2)))
+    )
+    us = rng.uniform(-robot.u_max, robot.u_max, (N, 2))
+    push = np.column_stack((rng.uniform(-80.0, 80.0, N), rng.uniform(0.0, robot.head, N)))
+    push[:3, 0] = 0.0
+    d = robot.trajectory_derivatives(xs, us, push)
+    for k in range(N):
+        step = robot.step_derivatives(xs[k], us[k], *push[k])
+        force = robot.ankle_force_derivatives(xs[k], us[k], *push[k])
+        for got, want in (
+            (d.x_next[k], step.x_next),
+            (d.fx[k], step.fx),
+            (d.fu[k], step.fu),
+            (d.force[k], force.f),
+            (d.force_x[k], force.dx),
+            (d.force_u[k], force.du),
+        ):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-10)
+        x_next, f = robot.step_and_force(xs[k], us[k], *push[k])
+        np.testing.assert_allclose(x_next, robot.step(xs[k], us[k], *push[k]), atol=1e-12)
+        np.testing.assert_allclose(f, robot.ankle_force(xs[k], us[k], *push[k]), atol=1e-9)
+    with pytest.raises(ValueError, match="push"):
+        robot.trajectory_derivatives(xs, us, push + np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="finite"):
+        robot.trajectory_derivatives(np.full_like(xs, np.nan), us, push)
 
 
 def test_foot_rows_and_jacobians_match_problem_path(robot):
@@ -58,7 +124,6 @@ def test_foot_rows_and_jacobians_match_problem_path(robot):
     ddp.xs[:] = rng.uniform(-0.3, 0.3, ddp.xs.shape)
     ddp.us[:] = rng.uniform(-40.0, 40.0, ddp.us.shape)
     ddp.force[:] = [robot.ankle_force(ddp.xs[k], ddp.us[k], 30.0, 0.4) for k in range(5)]
-    ddp.lam_foot[:] = 1e9  # every row in the merit, so every Jacobian is computed
     ddp.linearise()
     c = ddp.foot_rows(ddp.us, ddp.force) - ddp.s.foot_margin
     cz = ddp.foot_jacobian()
@@ -74,7 +139,6 @@ def test_second_derivatives_match_central_differences(robot):
     ddp.xs[:] = [[0.1, 0.3, 0.5, -0.4]] * 3
     ddp.us[:] = [[10.0, -5.0]] * 2
     ddp.force[:] = [robot.ankle_force(ddp.xs[k], ddp.us[k], 30.0, 0.4) for k in range(2)]
-    ddp.lam_foot[:] = 1e9
     ddp.linearise(second_order=True)
     x, u = ddp.xs[0], ddp.us[0]
     h = 1e-5

@@ -50,6 +50,7 @@ import numpy as np
 from rt_balance.cost import lqr
 from rt_balance.robot import Equilibrium
 from rt_balance.trajopt.problem import F_Z_MIN, Problem, Status, TrajectoryResult
+from rt_balance.trajopt.small_qp import active_set_law, solve_small_qp
 
 __all__ = ["DdpSettings", "lqr_guess", "solve_ddp"]
 
@@ -75,8 +76,9 @@ class DdpSettings:
         foot_margin, state_margin: The rows are tightened by these margins, so
             that a solution within the tolerances meets the true limits strictly
             (``robot.fell`` allows no excess at all).
-        mu_foot, mu_state: Initial augmented-Lagrangian penalties of the foot rows
-            [1/(N m)^2 in cost units] and of the state box [1/rad^2].
+        mu_foot: Penalty on any foot-row excess the knot QPs could not remove
+            [1/(N m)^2 in cost units] (the rows are constraints of those QPs).
+        mu_state: Initial augmented-Lagrangian penalty of the state box [1/rad^2].
         mu_max: Penalty beyond which the limits are declared unattainable.
         reg_min, reg_max: Range of the Q_uu regularisation.
         max_outer: Most multiplier updates.
@@ -84,6 +86,9 @@ class DdpSettings:
             run until the expected merit reduction falls below
             ``switch (1 + |merit|)``; from then on, and for the returned gains, the
             exact DDP expansion with ``V_x . f_zz``. ``inf``: exact throughout.
+        active_weight: ``rho`` of ``rho c_u'c_u`` added to Q_uu across the foot
+            rows active at the last backward pass [cost/(N m)^2]; it leaves the
+            knot QP's solution alone and keeps its Hessian positive definite.
     """
 
     foot_tol: float = 1e-6
@@ -97,54 +102,11 @@ class DdpSettings:
     reg_max: float = 1e8
     max_outer: int = 30
     switch: float = 1e-4
+    active_weight: float = 1.0
 
 
 class _NotPositiveDefiniteError(ArithmeticError):
     """The backward pass met a Q_uu that is not positive definite, or a NaN."""
-
-
-def _box_qp(
-    H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray, x: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Minimise ``x'Hx/2 + g'x`` over ``lb <= x <= ub`` by projected Newton.
-
-    Tassa et al. 2014, Algorithm 1: Newton steps on the free variables, a
-    projected Armijo line search, the clamped set from the gradient's sign.
-
-    Args:
-        H: (n, n) positive-definite Hessian. g: (n,) gradient.
-        lb, ub: (n,) bounds, lb <= 0 <= ub. x: (n,) starting guess.
-
-    Returns:
-        x: (n,) the minimiser; free: (n,) bool, the variables not clamped.
-    """
-    x = np.clip(x, lb, ub)
-    value = 0.5 * x @ H @ x + g @ x
-    for _ in range(50):
-        grad = g + H @ x
-        clamped = ((x <= lb) & (grad > 0.0)) | ((x >= ub) & (grad < 0.0))
-        free = ~clamped
-        if not free.any():
-            break
-        search = np.zeros_like(x)
-        Hf = H[np.ix_(free, free)]
-        search[free] = -np.linalg.solve(Hf, grad[free])
-        slope = search @ grad
-        if slope > -1e-14 * (1.0 + abs(value)):
-            break
-        step = 1.0
-        while step > 1e-10:
-            trial = np.clip(x + step * search, lb, ub)
-            trial_value = 0.5 * trial @ H @ trial + g @ trial
-            if trial_value - value <= 0.1 * (grad @ (trial - x)):
-                break
-            step *= 0.5
-        else:
-            break
-        x, value = trial, trial_value
-    grad = g + H @ x
-    free = ~(((x <= lb) & (grad > 0.0)) | ((x >= ub) & (grad < 0.0)))
-    return x, free
 
 
 def lqr_guess(problem: Problem) -> np.ndarray:
@@ -170,7 +132,15 @@ def lqr_guess(problem: Problem) -> np.ndarray:
 
 
 class _Ddp:
-    """Preallocated per-knot data and the three passes of one DDP solve."""
+    """Preallocated per-knot data and the three passes of one DDP solve.
+
+    The backward pass works on augmented matrices: with ``z = (x, u)``, the
+    quadratic model of knot k's Q-function is ``[1; dz]' Qa [1; dz]`` with
+    ``Qa = La_k + Ja_k' Va_{k+1} Ja_k``, ``La_k = [[0, l_z'], [l_z, l_zz]]``,
+    ``Ja_k = diag(1, J_k)`` and ``Va = [[., V_x'], [V_x, V_xx]]``; the policy
+    ``du = k + G dx`` gives ``Va_k = S' Qa S`` with ``S = [[1, 0], [0, I], [k, G]]``:
+    the value updates of the module docstring in two products.
+    """
 
     def __init__(self, problem: Problem, settings: DdpSettings) -> None:
         self.pb = problem
@@ -182,8 +152,7 @@ class _Ddp:
         self.Q2 = 2.0 * cost.T * cost.Q
         self.R2 = 2.0 * cost.T * cost.R
         self.P2 = 2.0 * problem.P
-        foot = robot.foot
-        self.toe, self.heel, self.h = problem.toe, problem.heel, foot.ankle_height
+        self.toe, self.heel, self.h = problem.toe, problem.heel, robot.foot.ankle_height
         # Trajectory and its derivatives.
         self.xs = np.empty((N + 1, nx))
         self.us = np.empty((N, nu))
@@ -193,21 +162,37 @@ class _Ddp:
         self.second_order = False
         self.J2 = np.zeros((N, nx, self.nz, self.nz))
         self.force_zz = np.zeros((N, 2, self.nz, self.nz))
-        # Augmented-Lagrangian state.
+        # Foot-row multipliers of the knot QPs; augmented-Lagrangian state of the box.
         self.lam_foot = np.zeros((N, 3))
         self.lam_up = np.zeros((N, nx))
         self.lam_lo = np.zeros((N, nx))
         self.mu_foot = settings.mu_foot
         self.mu_state = settings.mu_state
-        # Backward-pass output.
+        # Backward-pass data and output.
+        self.La = np.zeros((N, 1 + self.nz, 1 + self.nz))
+        self.Ja = np.zeros((N, 1 + nx, 1 + self.nz))
+        self.Ja[:, 0, 0] = 1.0
         self.kff = np.zeros((N, nu))
         self.G = np.zeros((N, nu, nx))
-        self.l1 = np.empty((N, self.nz))
-        self.l2 = np.empty((N, self.nz, self.nz))
+        self.Qu = np.zeros((N, nu))
+        self.Quu = np.zeros((N, nu, nu))
+        self.Huu = np.tile(np.eye(nu), (N, 1, 1))
+        self.Huu_inv = np.tile(np.eye(nu), (N, 1, 1))
+        self.box = np.vstack((np.eye(nu), -np.eye(nu)))
         self.eye_u = np.eye(nu)
         self.x_upper = problem.x_upper - settings.state_margin
         self.x_lower = problem.x_lower + settings.state_margin
         self.reg = settings.reg_min
+
+    @property
+    def l1(self) -> np.ndarray:
+        """(N, nx+nu) gradients of the running terms (a view into La)."""
+        return self.La[:, 1:, 0]
+
+    @property
+    def l2(self) -> np.ndarray:
+        """(N, nx+nu, nx+nu) Hessians of the running terms (a view into La)."""
+        return self.La[:, 1:, 1:]
 
     # ----------------------------------------------------------- constraint rows
 
@@ -228,13 +213,13 @@ class _Ddp:
         )
 
     def merit(self, xs: np.ndarray, us: np.ndarray, force: np.ndarray) -> tuple[float, float]:
-        """Cost and augmented-Lagrangian merit of a trajectory."""
+        """Cost and merit: the state box's augmented Lagrangian, a penalty on foot excess."""
         cost = self.pb.total_cost(xs, us)
-        c = self.foot_rows(us, force)
+        c = np.maximum(self.foot_rows(us, force), 0.0)
         up = xs[1:] - self.x_upper
         lo = self.x_lower - xs[1:]
         penalty = (
-            _phr(c, self.lam_foot, self.mu_foot)
+            0.5 * self.mu_foot * float((c * c).sum())
             + _phr(up, self.lam_up, self.mu_state)
             + _phr(lo, self.lam_lo, self.mu_state)
         )
@@ -247,16 +232,19 @@ class _Ddp:
         return max(float(c.max()), 0.0), max(float(over.max()), 0.0)
 
     def update_multipliers(self) -> None:
-        """Outer step of the augmented Lagrangian: lam <- max(0, lam + mu g)."""
-        c = self.foot_rows(self.us, self.force)
-        self.lam_foot = np.maximum(self.lam_foot + self.mu_foot * c, 0.0)
+        """Outer step of the augmented Lagrangian on the state box: lam <- max(0, lam + mu g)."""
         self.lam_up = np.maximum(self.lam_up + self.mu_state * (self.xs[1:] - self.x_upper), 0.0)
         self.lam_lo = np.maximum(self.lam_lo + self.mu_state * (self.x_lower - self.xs[1:]), 0.0)
 
     # ------------------------------------------------------------- the passes
 
     def rollout(self, alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Forward pass: u = us + alpha k + G (x - xs), clipped; None when it diverges."""
+        """Forward pass: u = us + alpha k + G (x - xs), kept feasible; None when it diverges.
+
+        The torque box clips u; where the foot rows then fail, u is moved to the
+        nearest torques (in the Q_uu metric) meeting them, which the rows being
+        exactly affine in u at the rollout's state makes one small QP.
+        """
         pb, robot = self.pb, self.pb.robot
         xs = np.empty_like(self.xs)
         us = np.empty_like(self.us)
@@ -264,89 +252,112 @@ class _Ddp:
         x = pb.x0
         xs[0] = x
         u_max = pb.u_max
+        u_min = -u_max
+        u_ff = self.us + alpha * self.kff
+        push = pb.push.tolist()
+        h, toe, heel = self.h, self.toe, self.heel
+        limit = -self.s.foot_margin
         try:
             for k in range(self.N):
-                u = self.us[k] + alpha * self.kff[k] + self.G[k] @ (x - self.xs[k])
-                u = np.minimum(np.maximum(u, -u_max), u_max)
-                p, r = pb.push[k]
-                us[k] = u
-                force[k] = robot.ankle_force(x, u, p, r)
-                x = robot.step(x, u, p, r)
-                if not np.abs(x).max() < _DIVERGED:
+                u = np.minimum(np.maximum(u_ff[k] + self.G[k] @ (x - self.xs[k]), u_min), u_max)
+                p, r = push[k]
+                x_next, f = robot.step_and_force(x, u, p, r)
+                fx, fz = f.tolist()
+                moment = float(u[0]) - h * fx
+                if max(moment - toe * fz, heel * fz - moment, F_Z_MIN - fz) > limit:
+                    feasible = self._project(k, x, u, f, p, r)
+                    if feasible is not None:
+                        u = feasible
+                        x_next, f = robot.step_and_force(x, u, p, r)
+                if not np.abs(x_next).max() < _DIVERGED:
                     return None
-                xs[k + 1] = x
+                us[k], force[k] = u, f
+                x = xs[k + 1] = x_next
         except ValueError:
             return None
         return xs, us, force
 
-    def linearise(self, second_order: bool = False) -> None:
-        """Dynamics Jacobians along the nominal, and the ankle force's where it matters.
+    def _project(
+        self, k: int, x: np.ndarray, u: np.ndarray, f: np.ndarray, p: float, r: float
+    ) -> np.ndarray | None:
+        """Torques nearest u (Q_uu metric of knot k) meeting the box and the foot rows at x.
 
-        The ankle-force Jacobians (and so the foot rows') are needed only at knots
-        where a foot row enters the merit (``lam + mu c > 0``); elsewhere the
-        rows' values, kept from the forward pass, suffice.
+        The ankle force is affine in u, so its Jacobian at x comes exactly from
+        one force evaluation per control. None when no torques meet them.
+        """
+        robot, nu = self.pb.robot, self.nu
+        D = np.empty((2, nu))
+        for i in range(nu):
+            e = u.copy()
+            e[i] += 1.0
+            D[:, i] = robot.ankle_force(x, e, p, r) - f
+        moment_u = -self.h * D[0]
+        moment_u[0] += 1.0
+        rows = np.stack((moment_u - self.toe * D[1], self.heel * D[1] - moment_u, -D[1]))
+        c = self.foot_rows(u[None], f[None])[0]
+        A = np.vstack((self.box, rows))
+        b = np.concatenate((self.pb.u_max - u, self.pb.u_max + u, -c))
+        sol = solve_small_qp(self.Huu[k], self.Huu_inv[k], np.zeros(nu), A, b)
+        return None if sol is None else np.clip(u + sol.x, -self.pb.u_max, self.pb.u_max)
+
+    def linearise(self, second_order: bool = False) -> None:
+        """Dynamics and ankle-force Jacobians along the nominal, one robot call for both.
 
         With ``second_order``, also the second derivatives (N, nx|2, nz, nz) by
         forward differences of the analytic Jacobians (step ``_FD_STEP``).
         """
-        pb, robot, nx = self.pb, self.pb.robot, self.nx
+        pb, robot, nx, N = self.pb, self.pb.robot, self.nx, self.N
         self.second_order = second_order
-        w = self.lam_foot + self.mu_foot * self.foot_rows(self.us, self.force)
-        active = (w > 0.0).any(axis=1)
-        self.force_z[~active] = 0.0
-        self.force_zz[~active] = 0.0
-        z = np.empty(self.nz)
-        for k in range(self.N):
-            x, u = self.xs[k], self.us[k]
-            p, r = pb.push[k]
-            d = robot.step_derivatives(x, u, p, r)
-            self.J[k, :, :nx] = d.fx
-            self.J[k, :, nx:] = d.fu
-            if active[k]:
-                a = robot.ankle_force_derivatives(x, u, p, r)
-                self.force_z[k, :, :nx] = a.dx
-                self.force_z[k, :, nx:] = a.du
-            if not second_order:
-                continue
-            z[:nx], z[nx:] = x, u
-            for j in range(self.nz):
-                zj = z.copy()
-                zj[j] += _FD_STEP
-                dj = robot.step_derivatives(zj[:nx], zj[nx:], p, r)
-                self.J2[k, :, :nx, j] = (dj.fx - d.fx) / _FD_STEP
-                self.J2[k, :, nx:, j] = (dj.fu - d.fu) / _FD_STEP
-                if active[k]:
-                    aj = robot.ankle_force_derivatives(zj[:nx], zj[nx:], p, r)
-                    self.force_zz[k, :, :nx, j] = (aj.dx - a.dx) / _FD_STEP
-                    self.force_zz[k, :, nx:, j] = (aj.du - a.du) / _FD_STEP
-        if second_order:
-            self.J2 = 0.5 * (self.J2 + self.J2.transpose(0, 1, 3, 2))
-            self.force_zz = 0.5 * (self.force_zz + self.force_zz.transpose(0, 1, 3, 2))
+        d = robot.trajectory_derivatives(self.xs[:N], self.us, pb.push)
+        self.J[:, :, :nx] = d.fx
+        self.J[:, :, nx:] = d.fu
+        self.Ja[:, 1:, 1:] = self.J
+        self.force[:] = d.force
+        self.force_z[:, :, :nx] = d.force_x
+        self.force_z[:, :, nx:] = d.force_u
+        if not second_order:
+            return
+        for j in range(self.nz):
+            xs, us = self.xs[:N].copy(), self.us.copy()
+            if j < nx:
+                xs[:, j] += _FD_STEP
+            else:
+                us[:, j - nx] += _FD_STEP
+            dj = robot.trajectory_derivatives(xs, us, pb.push)
+            self.J2[:, :, :nx, j] = (dj.fx - d.fx) / _FD_STEP
+            self.J2[:, :, nx:, j] = (dj.fu - d.fu) / _FD_STEP
+            self.force_zz[:, :, :nx, j] = (dj.force_x - d.force_x) / _FD_STEP
+            self.force_zz[:, :, nx:, j] = (dj.force_u - d.force_u) / _FD_STEP
+        self.J2 = 0.5 * (self.J2 + self.J2.transpose(0, 1, 3, 2))
+        self.force_zz = 0.5 * (self.force_zz + self.force_zz.transpose(0, 1, 3, 2))
 
     def cost_terms(self) -> tuple[np.ndarray, np.ndarray]:
         """Gradients and Gauss-Newton Hessians of l plus the penalties, all knots.
 
-        Fills l1 (N, nx+nu) and l2 (N, nx+nu, nx+nu) for knots 0..N-1 (the state
+        Fills La (l1 (N, nx+nu), l2 (N, nx+nu, nx+nu)) for knots 0..N-1 (the state
         box of knot k rides on knot k's state) and returns the terminal
-        (V_x, V_xx) with the state box of x_N.
+        (V_x, V_xx) with the state box of x_N. The foot rows enter as the knot
+        QPs' constraints; here only their excess, if any, is penalised, and with
+        the second-order expansion their curvature weighted by the QPs' multipliers.
         """
         pb, nx, N = self.pb, self.nx, self.N
         xs, us = self.xs, self.us
         dx = xs - pb.x_d
+        self.La[:] = 0.0
         l1, l2 = self.l1, self.l2
         l1[:, :nx] = dx[:N] @ self.Q2.T
         l1[:, nx:] = us @ self.R2.T
-        l2[:] = 0.0
         l2[:, :nx, :nx] = self.Q2
         l2[:, nx:, nx:] = self.R2
         # Foot rows.
-        cz = self.foot_jacobian()
-        w = np.maximum(self.lam_foot + self.mu_foot * self.foot_rows(us, self.force), 0.0)
-        active = (w > 0.0).astype(float)
-        l1 += np.einsum("ki,kiz->kz", w, cz)
-        l2 += self.mu_foot * np.einsum("ki,kiz,kiy->kzy", active, cz, cz)
+        excess = np.maximum(self.foot_rows(us, self.force), 0.0)
+        if excess.any():
+            cz = self.foot_jacobian()
+            l1 += self.mu_foot * np.einsum("ki,kiz->kz", excess, cz)
+            l2 += self.mu_foot * np.einsum("ki,kiz,kiy->kzy", (excess > 0.0) * 1.0, cz, cz)
         if self.second_order:
             # c_i is affine in the ankle force: its curvature is that of the force.
+            w = self.lam_foot + self.mu_foot * excess
             h, toe, heel = self.h, self.toe, self.heel
             comb = np.stack(
                 (-h * w[:, 0] + h * w[:, 1], -toe * w[:, 0] + heel * w[:, 1] - w[:, 2]), axis=1
@@ -360,12 +371,19 @@ class _Ddp:
         l1[1:, :nx] += grad[:-1]
         idx = np.arange(nx)
         l2[1:, idx, idx] += curv[:-1]
+        self.La[:, 0, 1:] = l1
         Vx = self.P2 @ dx[N] + grad[-1]
         Vxx = self.P2 + np.diag(curv[-1])
         return Vx, Vxx
 
     def backward(self, Vx: np.ndarray, Vxx: np.ndarray) -> tuple[float, float]:
         """Backward pass: feedforward k, gains G and the expected-reduction terms.
+
+        At each knot the control QP over du: the torque box and the foot rows
+        linearised at the nominal (exact in u), ``c + c_u du <= 0``. Its active
+        rows, held as equalities while x moves (``c_x dx + c_u du = 0``), give the
+        gains: for a box row that is Tassa's zero row, for a foot row the
+        sensitivity that keeps the centre of pressure on the edge.
 
         Returns:
             (dV1, dV2): the model's change of merit for a step alpha is
@@ -375,47 +393,99 @@ class _Ddp:
             _NotPositiveDefiniteError: Q_uu + reg I is not positive definite or not finite.
         """
         nx = self.nx
+        ix = 1 + nx
         reg_eye = self.reg * self.eye_u
         u_max = self.pb.u_max
-        rhs = np.empty((self.nu, 1 + nx))
-        dV1 = dV2 = 0.0
+        lb = -u_max - self.us
+        ub = u_max - self.us
+        c = self.foot_rows(self.us, self.force)
+        cz = self.foot_jacobian()
+        Va = np.empty((ix, ix))
+        Va[0, 0] = 0.0
+        Va[1:, 0] = Va[0, 1:] = Vx
+        Va[1:, 1:] = Vxx
+        S = np.zeros((1 + self.nz, ix))
+        S[:ix, :ix] = np.eye(ix)
+        # Rows active at the last pass: Q_uu need only be positive definite across
+        # them, so ``rho c_u'c_u`` is added there, which moves only their multipliers.
+        held = self.lam_foot > 0.0
+        rho = self.s.active_weight
+        self.lam_foot[:] = 0.0
         for k in range(self.N - 1, -1, -1):
-            Jk = self.J[k]
-            g = self.l1[k] + Jk.T @ Vx
-            H = self.l2[k] + Jk.T @ (Vxx @ Jk)
+            Ja = self.Ja[k]
+            Qa = self.La[k] + Ja.T @ Va @ Ja
             if self.second_order:
-                H = H + np.tensordot(Vx, self.J2[k], 1)
-            Qx, Qu = g[:nx], g[nx:]
-            Qxx, Qux, Quu = H[:nx, :nx], H[nx:, :nx], H[nx:, nx:]
-            Quu_reg = Quu + reg_eye
-            rhs[:, 0] = Qu
-            rhs[:, 1:] = Qux
-            sol = -_solve_pd(Quu_reg, rhs, k)
-            kk = sol[:, 0]
-            lb = -u_max - self.us[k]
-            ub = u_max - self.us[k]
-            if (kk >= lb).all() and (kk <= ub).all():
-                Gk = sol[:, 1:]
-            else:
-                kk, free = _box_qp(Quu_reg, Qu, lb, ub, self.kff[k])
-                Gk = np.zeros((self.nu, nx))
-                if free.any():
-                    Gk[free] = -np.linalg.solve(Quu_reg[np.ix_(free, free)], Qux[free])
-            QuuG_Qux = Quu @ Gk + Qux
-            Vx = Qx + Gk.T @ (Quu @ kk + Qu) + Qux.T @ kk
-            Vxx = Qxx + Gk.T @ QuuG_Qux + Qux.T @ Gk
-            Vxx = 0.5 * (Vxx + Vxx.T)
-            self.kff[k] = kk
-            self.G[k] = Gk
-            dV1 += kk @ Qu
-            dV2 += 0.5 * kk @ Quu @ kk
-        if not (math.isfinite(dV1) and math.isfinite(dV2) and np.all(np.isfinite(Vxx))):
+                Qa[1:, 1:] += np.tensordot(Va[1:, 0], self.J2[k], 1)
+            Quu = Qa[ix:, ix:]
+            H = Quu + reg_eye
+            if held[k].any():
+                rows = cz[k, held[k], nx:]
+                H = H + rho * rows.T @ rows
+            H_inv = _inv_pd(H, k)
+            B = Qa[ix:, :ix]
+            Y = -H_inv @ B
+            kk = Y[:, 0]
+            rows_u = cz[k, :, nx:]
+            if not ((kk >= lb[k]).all() and (kk <= ub[k]).all() and (rows_u @ kk <= -c[k]).all()):
+                Y = self._constrained_law(k, H, H_inv, B, Y, lb[k], ub[k], c[k], cz[k])
+            S[ix:] = Y
+            Va = S.T @ Qa @ S
+            Va = 0.5 * (Va + Va.T)
+            self.kff[k] = Y[:, 0]
+            self.G[k] = Y[:, 1:]
+            self.Qu[k] = B[:, 0]
+            self.Quu[k] = Quu
+            self.Huu[k] = H
+            self.Huu_inv[k] = H_inv
+        dV1 = float(np.einsum("ki,ki->", self.kff, self.Qu))
+        dV2 = 0.5 * float(np.einsum("ki,kij,kj->", self.kff, self.Quu, self.kff))
+        if not (math.isfinite(dV1) and math.isfinite(dV2) and np.all(np.isfinite(Va))):
             raise _NotPositiveDefiniteError("non-finite value in the backward pass")
         return dV1, dV2
 
+    def _constrained_law(
+        self,
+        k: int,
+        H: np.ndarray,
+        H_inv: np.ndarray,
+        B: np.ndarray,
+        free: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        c: np.ndarray,
+        cz: np.ndarray,
+    ) -> np.ndarray:
+        """The knot's control QP and its working-set gains: Y = [k | G] (nu, 1 + nx).
 
-def _solve_pd(A: np.ndarray, B: np.ndarray, k: int) -> np.ndarray:
-    """``A^-1 B`` for a small symmetric A, raising unless A is positive definite.
+        When the foot rows cannot be met together with the box at this
+        linearisation (an infeasible problem, or far from a solution), the box
+        alone is kept and the merit's penalty pulls the rows back.
+        """
+        nx, nu = self.nx, self.nu
+        n_box = 2 * nu
+        A = np.vstack((self.box, cz[:, nx:]))
+        rhs = np.zeros((A.shape[0], 1 + nx))
+        rhs[:n_box, 0] = np.concatenate((ub, -lb))
+        rhs[n_box:, 0] = -c
+        rhs[n_box:, 1:] = -cz[:, :nx]
+        sol = solve_small_qp(H, H_inv, B[:, 0], A, rhs[:, 0])
+        if sol is None:
+            A, rhs = A[:n_box], rhs[:n_box]
+            sol = solve_small_qp(H, H_inv, B[:, 0], A, rhs[:, 0])
+        if sol is None:
+            raise _NotPositiveDefiniteError(f"the torque-box QP failed at knot {k}")
+        Y = active_set_law(H_inv, A, free, rhs, sol.active)
+        Y[:, 0] = sol.x
+        for row, lam in zip(sol.active.tolist(), sol.lam.tolist(), strict=True):
+            if row < n_box:
+                Y[row % nu, 1:] = 0.0
+            else:
+                self.lam_foot[k, row - n_box] = lam
+        return Y
+
+
+def _inv_pd(A: np.ndarray, k: int) -> np.ndarray:
+    """Inverse of a small symmetric A, raising unless A is positive definite.
 
     Closed form for 1x1 and 2x2 (the hot loop's sizes), Cholesky otherwise.
 
@@ -428,16 +498,16 @@ def _solve_pd(A: np.ndarray, B: np.ndarray, k: int) -> np.ndarray:
         det = a * c - b * b
         if not (a > 0.0 and det > 1e-14 * a * c):
             raise _NotPositiveDefiniteError(f"Q_uu not positive definite at knot {k}")
-        return np.array([[c, -b], [-b, a]]) @ B / det
+        return np.array([[c / det, -b / det], [-b / det, a / det]])
     if n == 1:
         if not A[0, 0] > 0.0:
             raise _NotPositiveDefiniteError(f"Q_uu not positive definite at knot {k}")
-        return B / A[0, 0]
+        return 1.0 / A
     try:
-        np.linalg.cholesky(A)
+        L_inv = np.linalg.inv(np.linalg.cholesky(A))
     except np.linalg.LinAlgError as err:
         raise _NotPositiveDefiniteError(f"Q_uu not positive definite at knot {k}") from err
-    return np.linalg.solve(A, B)
+    return L_inv.T @ L_inv
 
 
 def _phr(g: np.ndarray, lam: np.ndarray, mu: float) -> float:
