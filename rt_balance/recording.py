@@ -39,16 +39,21 @@ robot/foot                  strip    the sole (static)
 =========================== ======== =====================================================
 
 Recording stays cheap for the loop: :meth:`Recording.log_step` writes into
-preallocated arrays; every ``chunk`` steps the rows become columns that later
-steps send one entity at a time with ``rr.send_columns`` (so no step pays for
-a whole chunk), and :meth:`Recording.close` sends the rest.
+preallocated arrays; every ``chunk`` steps the rows are copied aside, and each
+later step turns one entity's rows into columns and sends them with
+``rr.send_columns`` (so no step pays for a whole chunk: building all 28 at once
+took about 10 ms, building the stick figure from a list of strips alone 10 to
+30 ms, from one (n, nq + 1, 3) array 0.3 ms); :meth:`Recording.close` sends
+the rest.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +171,25 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+def _strips(body: np.ndarray, points: int) -> rr.ComponentColumnList:
+    """One line strip per row of ``body`` (n, points * 3), as columns of one strip a row."""
+    n = body.shape[0]
+    return rr.LineStrips3D.columns(strips=body.reshape(n, points, 3)).partition([1] * n)
+
+
+def _warm_up() -> None:
+    """Build (not send) one column of each kind the recording sends.
+
+    rerun sets itself up on first use (a time column took 12 ms the first time,
+    0.1 ms after): done here, that lands before the loop, not on a step.
+    """
+    rr.TimeColumn("step", sequence=np.zeros(1, dtype=np.int64))
+    rr.TimeColumn("sim_time", duration=np.zeros(1))
+    rr.Scalars.columns(scalars=np.zeros((1, 1)))
+    rr.Arrows3D.columns(origins=np.zeros((1, 3)), vectors=np.zeros((1, 3)))
+    _strips(np.zeros((1, 3)), 1)
+
+
 class Recording:
     """A rerun recording of one run, written to an ``.rrd`` file.
 
@@ -197,6 +221,7 @@ class Recording:
         self._rec = rr.RecordingStream("rt_balance", recording_id=str(uuid.uuid4()))
         self._rec.save(str(self.path), default_blueprint=blueprint())
         self._static(info)
+        _warm_up()
         nq, nu, nx = robot.nq, robot.nu, robot.nx
         n = self.chunk
         self._width = {
@@ -228,7 +253,7 @@ class Recording:
         self._closed = False
         self._active_names = self._series["qp/active"]
         self._r_max = float(robot.lengths[robot.push_link])
-        self._queue: list[tuple[str, object]] = []
+        self._queue: list[tuple[str, Callable[[], rr.ComponentColumnList]]] = []
         self._indexes: list[rr.TimeColumn] = []
 
     def _static(self, info: str) -> None:
@@ -288,7 +313,7 @@ class Recording:
         b["status"][i] = (code, float(info.qp_fallback))
         b["timing"][i] = (info.compute_time * 1e3, cycle_time * 1e3, slack * 1e3)
         b["cop"][i] = (
-            self._cop(b["x"][i], info.u, *b["push"][i]),
+            self._cop(x, info.u, p, r) if truth is not None else math.nan,
             self._cop(info.x_hat, info.u, info.p_hat, info.r_hat),
         )
         self._figure(i, x, p, r)
@@ -299,7 +324,7 @@ class Recording:
             self._send_one()
 
     def _cop(self, x: np.ndarray, u: np.ndarray, p: float, r: float) -> float:
-        if not math.isfinite(float(x.sum()) + float(u.sum()) + p + r):
+        if not math.isfinite(sum(x.tolist()) + sum(u.tolist()) + p + r):
             return math.nan
         try:
             return self.robot.cop(x, u, p, min(max(r, 0.0), self._r_max))
@@ -364,25 +389,25 @@ class Recording:
             "timing/slack": b["timing"][:, 2:],
         }
         self._queue = [
-            (path, rr.Scalars.columns(scalars=np.ascontiguousarray(v)))
+            (path, functools.partial(rr.Scalars.columns, scalars=np.ascontiguousarray(v)))
             for path, v in scalars.items()
         ]
-        strips = b["body"].reshape(n, nq + 1, 3)
-        self._queue.append(
-            ("robot/body", rr.LineStrips3D.columns(strips=list(strips)).partition([1] * n))
-        )
+        self._queue.append(("robot/body", functools.partial(_strips, b["body"], nq + 1)))
         self._queue.append(
             (
                 "robot/push",
-                rr.Arrows3D.columns(origins=b["arrow"][:, :3], vectors=b["arrow"][:, 3:]),
+                functools.partial(
+                    rr.Arrows3D.columns, origins=b["arrow"][:, :3], vectors=b["arrow"][:, 3:]
+                ),
             )
         )
         self.rows += n
         self._fill = 0
 
     def _send_one(self) -> None:
+        """Build the columns of one queued entity and send them."""
         path, columns = self._queue.pop()
-        rr.send_columns(path, indexes=self._indexes, columns=columns, recording=self._rec)
+        rr.send_columns(path, indexes=self._indexes, columns=columns(), recording=self._rec)
 
     def close(self) -> Path:
         """Send what is buffered, finish the file and return its path."""
