@@ -198,19 +198,14 @@ class _Ddp:
 
     def foot_rows(self, us: np.ndarray, force: np.ndarray) -> np.ndarray:
         """Foot rows c (N, 3) of Problem.path from the torques and ankle forces, plus the margin."""
-        moment = us[:, 0] - self.h * force[:, 0]
-        fz = force[:, 1]
-        c = np.stack((moment - self.toe * fz, self.heel * fz - moment, F_Z_MIN - fz), axis=1)
-        return c + self.s.foot_margin
+        return self.pb.foot_values(us, force) + self.s.foot_margin
 
     def foot_jacobian(self) -> np.ndarray:
         """Foot-row Jacobians (N, 3, nx+nu) over (x, u) at the nominal."""
-        fz = self.force_z
-        moment = -self.h * fz[:, 0]
-        moment[:, self.nx] += 1.0
-        return np.stack(
-            (moment - self.toe * fz[:, 1], self.heel * fz[:, 1] - moment, -fz[:, 1]), axis=1
+        cx, cu = self.pb.foot_jacobians(
+            self.force_z[:, :, : self.nx], self.force_z[:, :, self.nx :]
         )
+        return np.concatenate((cx, cu), axis=2)
 
     def merit(self, xs: np.ndarray, us: np.ndarray, force: np.ndarray) -> tuple[float, float]:
         """Cost and merit: the state box's augmented Lagrangian, a penalty on foot excess."""
@@ -269,11 +264,11 @@ class _Ddp:
                     if feasible is not None:
                         u = feasible
                         x_next, f = robot.step_and_force(x, u, p, r)
-                if not np.abs(x_next).max() < _DIVERGED:
-                    return None
                 us[k], force[k] = u, f
                 x = xs[k + 1] = x_next
         except ValueError:
+            return None
+        if not np.abs(xs).max() < _DIVERGED:
             return None
         return xs, us, force
 
@@ -291,9 +286,7 @@ class _Ddp:
             e = u.copy()
             e[i] += 1.0
             D[:, i] = robot.ankle_force(x, e, p, r) - f
-        moment_u = -self.h * D[0]
-        moment_u[0] += 1.0
-        rows = np.stack((moment_u - self.toe * D[1], self.heel * D[1] - moment_u, -D[1]))
+        rows = self.pb.foot_jacobians(np.zeros((2, 0)), D)[1]
         c = self.foot_rows(u[None], f[None])[0]
         A = np.vstack((self.box, rows))
         b = np.concatenate((self.pb.u_max - u, self.pb.u_max + u, -c))
@@ -392,51 +385,51 @@ class _Ddp:
         Raises:
             _NotPositiveDefiniteError: Q_uu + reg I is not positive definite or not finite.
         """
-        nx = self.nx
+        nx, nu = self.nx, self.nu
         ix = 1 + nx
-        reg_eye = self.reg * self.eye_u
         u_max = self.pb.u_max
-        lb = -u_max - self.us
-        ub = u_max - self.us
         c = self.foot_rows(self.us, self.force)
         cz = self.foot_jacobian()
+        # Each knot's rows over du, A du <= b: the torque box, then the foot rows.
+        A = np.concatenate((np.broadcast_to(self.box, (self.N, *self.box.shape)), cz[:, :, nx:]), 1)
+        b = np.concatenate((u_max - self.us, u_max + self.us, -c), axis=1)
+        # Rows active at the last pass: Q_uu need only be positive definite across
+        # them, so ``rho c_u'c_u`` is added there, which moves only their multipliers.
+        held = (self.lam_foot > 0.0) * self.s.active_weight
+        H_add = self.reg * self.eye_u + np.einsum(
+            "kiu,ki,kiv->kuv", cz[:, :, nx:], held, cz[:, :, nx:]
+        )
+        self.lam_foot[:] = 0.0
         Va = np.empty((ix, ix))
         Va[0, 0] = 0.0
         Va[1:, 0] = Va[0, 1:] = Vx
         Va[1:, 1:] = Vxx
         S = np.zeros((1 + self.nz, ix))
         S[:ix, :ix] = np.eye(ix)
-        # Rows active at the last pass: Q_uu need only be positive definite across
-        # them, so ``rho c_u'c_u`` is added there, which moves only their multipliers.
-        held = self.lam_foot > 0.0
-        rho = self.s.active_weight
-        self.lam_foot[:] = 0.0
+        Qa_all = np.empty_like(self.La)
+        Y_all = np.empty((self.N, nu, ix))
         for k in range(self.N - 1, -1, -1):
             Ja = self.Ja[k]
             Qa = self.La[k] + Ja.T @ Va @ Ja
             if self.second_order:
                 Qa[1:, 1:] += np.tensordot(Va[1:, 0], self.J2[k], 1)
-            Quu = Qa[ix:, ix:]
-            H = Quu + reg_eye
-            if held[k].any():
-                rows = cz[k, held[k], nx:]
-                H = H + rho * rows.T @ rows
+            H = Qa[ix:, ix:] + H_add[k]
             H_inv = _inv_pd(H, k)
-            B = Qa[ix:, :ix]
-            Y = -H_inv @ B
-            kk = Y[:, 0]
-            rows_u = cz[k, :, nx:]
-            if not ((kk >= lb[k]).all() and (kk <= ub[k]).all() and (rows_u @ kk <= -c[k]).all()):
-                Y = self._constrained_law(k, H, H_inv, B, Y, lb[k], ub[k], c[k], cz[k])
+            Y = -H_inv @ Qa[ix:, :ix]
+            if not (A[k] @ Y[:, 0] <= b[k]).all():
+                Y = self._constrained_law(k, H, H_inv, Qa[ix:, 0], Y, A[k], b[k], cz[k, :, :nx])
             S[ix:] = Y
             Va = S.T @ Qa @ S
-            Va = 0.5 * (Va + Va.T)
-            self.kff[k] = Y[:, 0]
-            self.G[k] = Y[:, 1:]
-            self.Qu[k] = B[:, 0]
-            self.Quu[k] = Quu
-            self.Huu[k] = H
-            self.Huu_inv[k] = H_inv
+            Va += Va.T
+            Va *= 0.5
+            Qa_all[k] = Qa
+            Y_all[k] = Y
+        self.kff[:] = Y_all[:, :, 0]
+        self.G[:] = Y_all[:, :, 1:]
+        self.Qu[:] = Qa_all[:, ix:, 0]
+        self.Quu[:] = Qa_all[:, ix:, ix:]
+        self.Huu[:] = self.Quu + H_add
+        self.Huu_inv[:] = np.linalg.inv(self.Huu)
         dV1 = float(np.einsum("ki,ki->", self.kff, self.Qu))
         dV2 = 0.5 * float(np.einsum("ki,kij,kj->", self.kff, self.Quu, self.kff))
         if not (math.isfinite(dV1) and math.isfinite(dV2) and np.all(np.isfinite(Va))):
@@ -448,14 +441,19 @@ class _Ddp:
         k: int,
         H: np.ndarray,
         H_inv: np.ndarray,
-        B: np.ndarray,
+        Qu: np.ndarray,
         free: np.ndarray,
-        lb: np.ndarray,
-        ub: np.ndarray,
-        c: np.ndarray,
-        cz: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        c_x: np.ndarray,
     ) -> np.ndarray:
         """The knot's control QP and its working-set gains: Y = [k | G] (nu, 1 + nx).
+
+        Args:
+            k: Knot. H, H_inv: (nu, nu) regularised Q_uu and its inverse.
+            Qu: (nu,) gradient. free: (nu, 1 + nx) the unconstrained law.
+            A: (2 nu + 3, nu) rows over du (box, then foot). b: (2 nu + 3,) bounds.
+            c_x: (3, nx) the foot rows' state Jacobian (they move with dx).
 
         When the foot rows cannot be met together with the box at this
         linearisation (an infeasible problem, or far from a solution), the box
@@ -463,15 +461,13 @@ class _Ddp:
         """
         nx, nu = self.nx, self.nu
         n_box = 2 * nu
-        A = np.vstack((self.box, cz[:, nx:]))
         rhs = np.zeros((A.shape[0], 1 + nx))
-        rhs[:n_box, 0] = np.concatenate((ub, -lb))
-        rhs[n_box:, 0] = -c
-        rhs[n_box:, 1:] = -cz[:, :nx]
-        sol = solve_small_qp(H, H_inv, B[:, 0], A, rhs[:, 0])
+        rhs[:, 0] = b
+        rhs[n_box:, 1:] = -c_x
+        sol = solve_small_qp(H, H_inv, Qu, A, b)
         if sol is None:
             A, rhs = A[:n_box], rhs[:n_box]
-            sol = solve_small_qp(H, H_inv, B[:, 0], A, rhs[:, 0])
+            sol = solve_small_qp(H, H_inv, Qu, A, rhs[:, 0])
         if sol is None:
             raise _NotPositiveDefiniteError(f"the torque-box QP failed at knot {k}")
         Y = active_set_law(H_inv, A, free, rhs, sol.active)

@@ -189,21 +189,40 @@ class Problem:
             xs[k + 1] = self.robot.step(xs[k], us[k], *self.push[k])
         return xs
 
+    def foot_values(self, us: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """Foot rows ``c`` (..., 3) from torques us (..., nu) and ankle forces (..., 2).
+
+        ``c = (m - toe' f_z, heel' f_z - m, f_min - f_z)`` with the moment
+        ``m = tau_a - h f_x`` about the sole (the ankle torque is ``u[0]``).
+        """
+        moment = us[..., 0] - self.robot.foot.ankle_height * force[..., 0]
+        fz = force[..., 1]
+        return np.stack((moment - self.toe * fz, self.heel * fz - moment, F_Z_MIN - fz), axis=-1)
+
+    def foot_jacobians(
+        self, force_x: np.ndarray, force_u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians (cx (..., 3, nx), cu (..., 3, nu)) of :meth:`foot_values`.
+
+        Args:
+            force_x: (..., 2, nx), force_u: (..., 2, nu) the ankle force's Jacobians.
+        """
+        h = self.robot.foot.ankle_height
+        out = []
+        for d, torque in ((force_x, None), (force_u, 0)):
+            moment = -h * d[..., 0, :]
+            if torque is not None:
+                moment[..., torque] += 1.0
+            fz = d[..., 1, :]
+            out.append(np.stack((moment - self.toe * fz, self.heel * fz - moment, -fz), axis=-2))
+        return out[0], out[1]
+
     def path(self, k: int, x: np.ndarray, u: np.ndarray) -> PathConstraints:
         """Foot constraints ``c <= 0`` at knot k and their Jacobians."""
-        robot = self.robot
         p, r = self.push[k]
-        d = robot.ankle_force_derivatives(x, u, p, r)
-        h = robot.foot.ankle_height
-        # tau_a - h f_x as a row over (x, u): the ankle torque is u[0].
-        moment_x = -h * d.dx[0]
-        moment_u = -h * d.du[0]
-        moment_u[0] += 1.0
-        moment = u[0] - h * d.f[0]
-        c = np.array([moment - self.toe * d.f[1], self.heel * d.f[1] - moment, F_Z_MIN - d.f[1]])
-        cx = np.stack((moment_x - self.toe * d.dx[1], self.heel * d.dx[1] - moment_x, -d.dx[1]))
-        cu = np.stack((moment_u - self.toe * d.du[1], self.heel * d.du[1] - moment_u, -d.du[1]))
-        return PathConstraints(c, cx, cu)
+        d = self.robot.ankle_force_derivatives(x, u, p, r)
+        cx, cu = self.foot_jacobians(d.dx, d.du)
+        return PathConstraints(self.foot_values(u, d.f), cx, cu)
 
     def violation(self, xs: np.ndarray, us: np.ndarray) -> dict[str, float]:
         """Largest violation of each constraint family along a trajectory (0 when met).
@@ -212,13 +231,13 @@ class Problem:
         ``velocity`` [rad/s], ``foot`` [N m or N].
         """
         nq = self.robot.nq
-        dyn = max(
-            float(np.abs(xs[k + 1] - self.robot.step(xs[k], us[k], *self.push[k])).max())
-            for k in range(self.N)
-        )
+        step_force = [self.robot.step_and_force(xs[k], us[k], *self.push[k]) for k in range(self.N)]
+        x_next = np.array([x for x, _ in step_force])
+        force = np.array([f for _, f in step_force])
+        dyn = float(np.abs(xs[1:] - x_next).max())
         torque = float(np.maximum(np.abs(us) - self.u_max, 0.0).max())
         over = np.maximum(xs[1:] - self.x_upper, self.x_lower - xs[1:]).clip(min=0.0)
-        foot = max(float(self.path(k, xs[k], us[k]).c.max()) for k in range(self.N))
+        foot = float(self.foot_values(us, force).max())
         return {
             "dynamics": dyn,
             "torque": torque,

@@ -9,8 +9,8 @@ Notation (N knots, the robot's sizes nx, nu, m = nu + nx)::
                -u_max <= u_k <= u_max,  x_lower <= x_k <= x_upper  (k = 1..N)
                c(x_k, u_k) <= 0                               foot rows, Problem.path
 
-Each SQP iteration linearises the defects (``Robot.step_derivatives``) and the foot
-rows (``Problem.path``) at the current z and solves one sparse QP with proxsuite in
+Each SQP iteration linearises the defects and the foot rows (one
+``Robot.trajectory_derivatives`` call) at the current z and solves one sparse QP in
 the new point z+ itself (not the step), so that the previous QP solution is a good
 warm start and the box bounds never change. The cost is quadratic, so its Hessian
 (block diagonal, constant) is exact for the cost; but the Lagrangian's curvature
@@ -199,22 +199,12 @@ class _Transcription:
         """Defects, foot rows, cost and their Jacobians at z; None if not finite."""
         if not np.all(np.isfinite(z)):
             return None
-        problem, robot = self.problem, self.problem.robot
-        N, nx, nu, nr = self.N, self.nx, self.nu, self.n_rows
+        problem = self.problem
         xs, us = self.unpack(z)
-        f = np.empty((N, nx))
-        A = np.empty((N, nx, nx))
-        B = np.empty((N, nx, nu))
-        c = np.empty((N, nr))
-        cx = np.empty((N, nr, nx))
-        cu = np.empty((N, nr, nu))
-        push = problem.push.tolist()
-        for k in range(N):
-            p, r = push[k]
-            d = robot.step_derivatives(xs[k], us[k], p, r)
-            f[k], A[k], B[k] = d.x_next, d.fx, d.fu
-            pc = problem.path(k, xs[k], us[k])
-            c[k], cx[k], cu[k] = pc.c, pc.cx, pc.cu
+        d = problem.robot.trajectory_derivatives(xs[:-1], us, problem.push)
+        f, A, B = d.x_next, d.fx, d.fu
+        c = problem.foot_values(us, d.force)
+        cx, cu = problem.foot_jacobians(d.force_x, d.force_u)
         if not (np.all(np.isfinite(f)) and np.all(np.isfinite(c))):
             return None
         defects = np.abs(xs[1:] - f)
