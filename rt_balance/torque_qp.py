@@ -376,11 +376,11 @@ class TorqueQP:
         nu = self.robot.nu
         t = self.tightening
         box = [m - t for m in self._u_max]
-        b_tight = [v - t for v in b]
+        upper = box + [v - t for v in b]
+        lower = [-v for v in box] + [-_INF] * len(b)
         self._C[nu:] = A
-        self._upper[:nu] = box
-        self._lower[:nu] = [-v for v in box]
-        self._upper[nu:] = b_tight
+        self._upper[:] = upper
+        self._lower[:nu] = lower[:nu]
         g = np.array([-v for v in u_des])
         qp = self._qp
         if self._initialised:
@@ -389,7 +389,7 @@ class TorqueQP:
             )
             qp.update(g=g, C=self._C, l=self._lower, u=self._upper)
             qp.solve()
-            if qp.results.info.status == _SOLVED and not self._complementary(A, box, b_tight):
+            if qp.results.info.status == _SOLVED and not self._complementary(lower, upper):
                 # A limit that loosened keeps its old multiplier and proxsuite stops
                 # at once on the stale point: start again from it with zero duals.
                 self.stale_warm_starts += 1
@@ -408,31 +408,28 @@ class TorqueQP:
         if not all(map(math.isfinite, u)):
             self._initialised = False
             return u, "non_finite"
+        rows = (self._C[nu:] @ qp.results.x).tolist()
         if any(abs(v) > m for v, m in zip(u, self._u_max, strict=True)) or any(
-            _dot(row, u) > bi for row, bi in zip(A, b, strict=True)
+            c > bi for c, bi in zip(rows, b, strict=True)
         ):
             return u, "violated"
-        if not self._complementary(A, box, b_tight):
+        if not self._complementary(lower, upper):
             return u, "max_iter"
         return u, "solved"
 
-    def _complementary(self, A: list[list[float]], box: list[float], b: list[float]) -> bool:
+    def _complementary(self, lower: list[float], upper: list[float]) -> bool:
         """True if every row with a multiplier is tight (the KKT point is not stale).
 
         Args:
-            A: The foot rows (6 lists of nu floats). box: (nu,) the box bound and
-                b: (6,) the foot bounds, both as given to proxsuite.
+            lower, upper: (nu + 6,) the bounds of the rows ``C u`` as given to proxsuite.
         """
         res = self._qp.results
-        x, z = res.x.tolist(), res.z.tolist()
+        cx, z = (self._C @ res.x).tolist(), res.z.tolist()
         ztol = 1e-7 * (1.0 + max(map(abs, z), default=0.0))
         stol = 1e-5
-        nu = len(box)
-        rows = [(x[i], box[i], -box[i]) for i in range(nu)]
-        rows += [(_dot(row, x), bi, -_INF) for row, bi in zip(A, b, strict=True)]
         return all(
-            (zi <= ztol or upper - cx <= stol) and (zi >= -ztol or cx - lower <= stol)
-            for zi, (cx, upper, lower) in zip(z, rows, strict=True)
+            (zi <= ztol or hi - c <= stol) and (zi >= -ztol or c - lo <= stol)
+            for zi, c, lo, hi in zip(z, cx, lower, upper, strict=True)
         )
 
     def _nominal(self, u_des: list[float]) -> list[float]:
