@@ -310,7 +310,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     def progress(done: int, total: int, stage: str) -> None:
         print(f"[{done}/{total}] {stage}", file=sys.stderr, flush=True)
 
-    reproduce(out, quick=args.quick, progress=progress)
+    reproduce(out, quick=args.quick, progress=progress, three_link=not args.no_three_link)
     print(f"wrote {out / 'report.md'} and {out / 'results.json'}")
     return 0
 
@@ -370,6 +370,11 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce = sub.add_parser("reproduce", help="reproduce the paper's results as a report")
     reproduce.add_argument("--quick", action="store_true", help="a small version (for CI)")
     reproduce.add_argument("--out", default="reports", help="report folder (default reports)")
+    reproduce.add_argument(
+        "--no-three-link",
+        action="store_true",
+        help="leave out the three-link human's section (issue 8)",
+    )
     reproduce.set_defaults(func=cmd_reproduce)
 
     run = sub.add_parser(

@@ -24,6 +24,9 @@ The experiments (paper figure numbers):
 * The largest constant head push each controller holds, forward and backward:
   LQR gain scheduling, the library controller, and the best any controller could
   do (the bisection limit).
+* Beyond the paper (issue 8, :mod:`rt_balance.three_link`): the three-link human
+  (ankle, knee, hip) beside the two-link human of the same mass and height:
+  bisection limits, the squat strategy, its library, held push and step time.
 
 Every closed-loop experiment runs twice: with the EKF (the controller sees only
 the noisy measurements) and with the true state and push (``use_truth``), so the
@@ -728,6 +731,7 @@ def reproduce(
     library: Any | None = None,
     robot: Robot | None = None,
     cache_limits: bool = True,
+    three_link: bool = True,
 ) -> dict:
     """Run the paper's section VI and beyond; write the report; return its results.
 
@@ -741,6 +745,8 @@ def reproduce(
         cache_limits: Keep the bisection limits (issue 3) between reports in the
             cache folder, keyed by the model and the horizon (see :class:`_Limits`);
             False computes them every time.
+        three_link: Add the section of issue 8 (:mod:`rt_balance.three_link`): the
+            three-link human beside the two-link human of its mass and height.
 
     Returns:
         The results, exactly as written to ``results.json``.
@@ -753,7 +759,7 @@ def reproduce(
     t_start = time.perf_counter()
     cfg = ExperimentConfig.for_run(bool(quick))
     staging = _Staging(Path(out_dir))
-    stages = _Stages(9, progress)
+    stages = _Stages(10 if three_link else 9, progress)
     try:
         robot = robot or Robot.paper()
         targets = _Targets(robot, Cost.paper(robot))
@@ -828,6 +834,19 @@ def reproduce(
                 robot, library, cfg, limits, targets, OptimalController, library_ctrl
             )
             plots.fig17(results["fig17"], "fig17_cost.png")
+        if three_link:
+            with stages.stage("three-link human: limits, squat, library (issue 8)"):
+                from rt_balance import three_link as tl
+
+                section = tl.three_link_section(
+                    tl.ThreeLinkConfig.for_run(cfg.quick),
+                    plots,
+                    horizon=cfg.horizon,
+                    seed=cfg.seed,
+                    use_cache=cache_limits,
+                )
+                section["goals"] = tl.goals(section)
+                results["three_link"] = section
         with stages.stage("goals and comparison"):
             results["goals"] = _goals(results)
             results["comparison"] = _comparison(results)
@@ -1439,6 +1458,10 @@ def _markdown(results: dict[str, Any]) -> str:
         for fig, (kind, plot) in zip(figs, entry["plots"].items(), strict=True):
             label = f"Fig. {fig}: {kind}" if fig else kind
             lines.append(f"![{label}]({plot})")
+    if "three_link" in results:
+        from rt_balance.three_link import markdown
+
+        lines += markdown(results["three_link"], fwd["bisection"])
     lines += ["", "## Time taken", "", "| stage | seconds |", "|---|---|"]
     for name, sec in results["stage_seconds"].items():
         lines.append(f"| {name} | {sec:.1f} |")

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from rt_balance import squat
+from rt_balance import squat, three_link
+from rt_balance.experiments import _Plots, _Staging
+from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.robot import Robot, bundled_urdf
 
 SQUAT_PUSH = 30.0
@@ -59,3 +63,66 @@ def test_com_height_and_knee_index(robot: Robot) -> None:
 def test_a_robot_without_a_knee_is_one_clear_error() -> None:
     with pytest.raises(ValueError, match="no joint named 'knee'"):
         squat.knee_index(Robot.paper())
+
+
+@pytest.fixture(scope="module")
+def small_library(robot: Robot) -> TrajectoryLibrary:
+    """Three forward head-push trajectories of 1 s (0, 15 and 30 N), each region 15 N wide.
+
+    Far smaller than the default three-link library, which takes minutes to build;
+    the section's code is the same whichever library it is given.
+    """
+    solved = squat.squat_trajectories(robot, (0.0, 15.0, 30.0), horizon=SHORT)
+    regions = [(-7.5, 7.5), (7.5, 22.5), (22.5, 100.0)]
+    return TrajectoryLibrary.from_trajectories(
+        robot,
+        [(res.xs, res.us, res.K) for _, res in solved],
+        np.array([(p, robot.head) for p, _ in solved]),
+        np.array([(lo, hi, 0.0, robot.head) for lo, hi in regions]),
+    )
+
+
+def test_quick_section_figures(tmp_path: Path, small_library: TrajectoryLibrary) -> None:
+    staging = _Staging(tmp_path)
+    plots = _Plots(Robot.paper(), staging)
+    cfg = three_link.ThreeLinkConfig.for_run(quick=True)
+    section = three_link.three_link_section(cfg, plots, use_cache=False, library=small_library)
+    section["goals"] = three_link.goals(section)
+    staging.commit()
+    staging.discard()
+    assert json.loads(json.dumps(section)) == json.loads(json.dumps(section, default=str))
+    assert section["model"]["joints"] == ["ankle", "knee", "hip"]
+    assert section["yardstick"]["mass"] == pytest.approx(section["model"]["mass"])
+    assert section["yardstick"]["height"] == pytest.approx(section["model"]["height"])
+    # Without a cache the quick section has no bisection limit and says so.
+    for name in (three_link.MODEL, three_link.YARDSTICK):
+        assert section["bisection"][name]["value"] is None
+        assert section["bisection"][name]["missing"]
+    rows = section["squat"]["rows"]
+    assert [r["p"] for r in rows] == list(cfg.squat_pushes)
+    assert section["goals"]["squat_knee_bend"]["value"] == max(r["knee_bend"] for r in rows)
+    for plot in section["plots"].values():
+        assert (tmp_path / plot).stat().st_size > 1000
+    # The held-push searches bracket their answers to the resolution.
+    held = section["held"]
+    for name in ("library_ekf", "library_truth"):
+        falls = held[f"{name}_falls_at"]
+        assert falls is None or 0.0 < falls - held[name] <= cfg.limit_tol
+    assert held["library_truth"] >= 15.0
+    step = section["step_time"]
+    assert 0.0 < step["p50"] <= step["p99"] <= step["max"]
+    assert section["goals"]["step_p99"]["met"] == (step["p99"] <= three_link.STEP_GOAL)
+    # A library handed in carries no build record: the build goal is not claimed.
+    assert section["library"]["build"] is None
+    assert section["goals"]["library_build"] == {"value": None, "met": False}
+    text = "\n".join(three_link.markdown(section, 60.0))
+    for plot in section["plots"].values():
+        assert f"]({plot})" in text
+
+
+def test_library_settings_fit_the_model(robot: Robot) -> None:
+    settings = three_link.library_settings(robot)
+    assert settings.r_grid == (round(robot.head, 4),)
+    assert all(len(v) == robot.nv for v in settings.impulse_velocities)
+    path = three_link.library_path(robot, settings)
+    assert path.name == f"library-{settings.key(robot)[:16]}.npz"
