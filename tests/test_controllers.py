@@ -16,7 +16,7 @@ from rt_balance.controllers import (
 )
 from rt_balance.cost import Cost, lqr
 from rt_balance.library.store import TrajectoryLibrary
-from rt_balance.loop import run
+from rt_balance.loop import quiet_gc, run
 from rt_balance.plant import PushProfile, SimulatedRobot
 from rt_balance.trajopt.problem import F_Z_MIN
 
@@ -198,19 +198,26 @@ def test_optimal_controller_holds_a_pulse():
 
 
 def test_controller_step_time(small_library):
-    """Guard with headroom: the goal (benchmarks/bench_controller.py) is p99 <= 0.5 ms."""
+    """Guard with headroom: the goal (benchmarks/bench_controller.py) is p99 <= 0.5 ms.
+
+    2000 closed-loop steps with the EKF, inside quiet_gc as in the loop. The
+    wall-time median and the p99 of the thread's CPU time are guarded: on this
+    shared 2-core machine a wall-time p99 measures the other jobs' time slices
+    as much as the step (the benchmark reports it).
+    """
     sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
     ctrl = BalanceController(ROBOT, small_library)
     z = sim.reset()
-    times = []
-    for _ in range(1000):
-        t0 = time.perf_counter()
-        u = ctrl.step(z)
-        times.append(time.perf_counter() - t0)
-        z = sim.apply(u)
-    # The median is the guard: on this shared 2-core machine a p99 measures the
-    # other jobs as much as the step (the benchmark reports the p99).
-    assert np.median(times) < 1.5e-3
+    wall, cpu = [], []
+    with quiet_gc():
+        for _ in range(2000):
+            c0, t0 = time.thread_time(), time.perf_counter()
+            u = ctrl.step(z)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+            z = sim.apply(u)
+    assert np.median(wall) < 1.0e-3
+    assert np.percentile(cpu, 99) < 2.0e-3
 
 
 PAPER_SCENARIOS = {

@@ -10,7 +10,7 @@ import rt_balance as rb
 from rt_balance.controllers import BalanceController, LqrGainScheduling
 from rt_balance.cost import Cost, lqr
 from rt_balance.library.store import TrajectoryLibrary
-from rt_balance.loop import run
+from rt_balance.loop import quiet_gc, run
 from rt_balance.plant import PushProfile, ReplayBackend, SimulatedRobot
 from rt_balance.recording import (
     FIGURE_ENTITIES,
@@ -142,6 +142,31 @@ def test_logging_a_step_is_cheap(tmp_path):
     rec.close()
     # Guard with headroom: the goal is a whole step with recording p99 <= 2 ms.
     assert np.median(times) < 1e-3
+
+
+def test_recording_spreads_each_chunk_over_the_steps(tmp_path):
+    """Guard: no step pays for a whole chunk (the goal: step with recording p99 <= 2 ms).
+
+    2100 steps with the default chunk of 1000 cross two chunk ends; the p99 and
+    the worst of the thread's CPU time per ``log_step`` are guarded (CPU time:
+    the other jobs on this shared machine do not count).
+    """
+    sim = SimulatedRobot(ROBOT, PushProfile.constant(10.0, ROBOT.head))
+    ctrl = LqrGainScheduling(ROBOT, use_truth=True)
+    rec = Recording(ROBOT, tmp_path / "chunks.rrd")
+    z = sim.reset()
+    cpu = []
+    with quiet_gc():
+        for k in range(2100):
+            u = ctrl.step(z, sim.truth)
+            c0 = time.thread_time()
+            rec.log_step(ctrl.last, sim.truth, k * ROBOT.T)
+            cpu.append(time.thread_time() - c0)
+            z = sim.apply(u)
+    rec.close()
+    assert rec.rows == 2100
+    assert np.percentile(cpu, 99) < 1.5e-3
+    assert max(cpu) < 10e-3
 
 
 def test_unwritable_or_wrong_paths_are_refused(tmp_path):
