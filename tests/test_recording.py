@@ -127,21 +127,30 @@ def test_stick_figure_and_push_arrow(recorded):
     assert np.allclose(tip[::2], ROBOT.push_point(truths[-1][: ROBOT.nq], ROBOT.head), atol=1e-6)
 
 
-def test_logging_a_step_is_cheap(tmp_path):
+def log_step_times(path, steps, chunk=1000):
+    """Wall and thread CPU times [s] of each ``log_step`` of a closed-loop run, in quiet_gc."""
     sim = SimulatedRobot(ROBOT, PushProfile.constant(10.0, ROBOT.head))
     ctrl = LqrGainScheduling(ROBOT, use_truth=True)
-    rec = Recording(ROBOT, tmp_path / "cheap.rrd", chunk=100)
+    rec = Recording(ROBOT, path, chunk=chunk)
     z = sim.reset()
-    times = []
-    for k in range(300):
-        u = ctrl.step(z, sim.truth)
-        t0 = time.perf_counter()
-        rec.log_step(ctrl.last, sim.truth, k * ROBOT.T)
-        times.append(time.perf_counter() - t0)
-        z = sim.apply(u)
+    wall, cpu = [], []
+    with quiet_gc():
+        for k in range(steps):
+            u = ctrl.step(z, sim.truth)
+            c0, t0 = time.thread_time(), time.perf_counter()
+            rec.log_step(ctrl.last, sim.truth, k * ROBOT.T)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+            z = sim.apply(u)
     rec.close()
+    assert rec.rows == steps
+    return np.array(wall), np.array(cpu)
+
+
+def test_logging_a_step_is_cheap(tmp_path):
+    wall, _ = log_step_times(tmp_path / "cheap.rrd", 300, chunk=100)
     # Guard with headroom: the goal is a whole step with recording p99 <= 2 ms.
-    assert np.median(times) < 1e-3
+    assert np.median(wall) < 1e-3
 
 
 def test_recording_spreads_each_chunk_over_the_steps(tmp_path):
@@ -151,20 +160,7 @@ def test_recording_spreads_each_chunk_over_the_steps(tmp_path):
     the worst of the thread's CPU time per ``log_step`` are guarded (CPU time:
     the other jobs on this shared machine do not count).
     """
-    sim = SimulatedRobot(ROBOT, PushProfile.constant(10.0, ROBOT.head))
-    ctrl = LqrGainScheduling(ROBOT, use_truth=True)
-    rec = Recording(ROBOT, tmp_path / "chunks.rrd")
-    z = sim.reset()
-    cpu = []
-    with quiet_gc():
-        for k in range(2100):
-            u = ctrl.step(z, sim.truth)
-            c0 = time.thread_time()
-            rec.log_step(ctrl.last, sim.truth, k * ROBOT.T)
-            cpu.append(time.thread_time() - c0)
-            z = sim.apply(u)
-    rec.close()
-    assert rec.rows == 2100
+    _, cpu = log_step_times(tmp_path / "chunks.rrd", 2100)
     assert np.percentile(cpu, 99) < 1.5e-3
     assert max(cpu) < 10e-3
 
