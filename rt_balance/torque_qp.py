@@ -357,11 +357,13 @@ class TorqueQP:
         if status == "solved":
             return self._finish(u, status, False, A, b, t0)
         G, h = np.array(A), np.array(b) - t
-        box = np.array(u_max) - t
-        projected, feasible = _project(np.array(des), G, h, box)
-        if not feasible:
-            projected, feasible = _project(np.array(des), G[:3], h[:3], box)
-            status = "end_infeasible" if feasible else "infeasible"
+        box, target = np.array(u_max) - t, np.array(des)
+        projected = _project(target, G, h, box)
+        if projected is None:
+            projected = _project(target, G[:3], h[:3], box)
+            status = "end_infeasible" if projected is not None else "infeasible"
+        if projected is None:
+            projected = _least_violation(target, G[:3], h[:3], box)
         return self._finish(projected.tolist(), status, True, A, b, t0)
 
     def _proxsuite(
@@ -482,7 +484,7 @@ def _subsets(n: int, k: int) -> np.ndarray:
 
 def _project(
     u_des: np.ndarray, A: np.ndarray, b: np.ndarray, u_max: np.ndarray
-) -> tuple[np.ndarray, bool]:
+) -> np.ndarray | None:
     """Exact Euclidean projection of u_des (nu,) onto ``{|u| <= u_max, A u <= b}``.
 
     The projection lies on the affine set of some linearly independent subset of
@@ -491,8 +493,7 @@ def _project(
     :func:`itertools.combinations` order on a tie).
 
     Returns:
-        The projection and True, or (no point meets every row) a best effort
-        inside the box and False.
+        The projection, or None if no point meets every row.
     """
     nu = u_des.size
     G = np.vstack((np.eye(nu), -np.eye(nu), A))
@@ -512,8 +513,8 @@ def _project(
     feasible = np.all(cand @ G.T <= h + scale, axis=1)
     if feasible.any():
         dist = np.where(feasible, np.sum((cand - u_des) ** 2, axis=1), np.inf)
-        return np.clip(cand[int(np.argmin(dist))], -u_max, u_max), True
-    return _least_violation(u_des, A, b, u_max), False
+        return np.clip(cand[int(np.argmin(dist))], -u_max, u_max)
+    return None
 
 
 def _least_violation(
