@@ -316,10 +316,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_model_reduce(args: argparse.Namespace) -> int:
-    """Reduce example-robot-data's human to a sagittal ankle-knee-hip chain (URDF)."""
-    from rt_balance.reduction import write_reduced_urdf
+    """Reduce example-robot-data's human to a sagittal ankle-knee-hip chain (URDF).
 
-    path = write_reduced_urdf(Path(args.output), height=args.height, weight=args.weight)
+    With ``--two-link``: the knee-locked two-link robot of the same mass and height.
+    """
+    from rt_balance.reduction import write_reduced_urdf, write_two_link_urdf
+
+    if args.two_link:
+        output = Path(args.output or "urdf/two_link_human.urdf")
+        path = write_two_link_urdf(output, height=args.height, weight=args.weight)
+    else:
+        output = Path(args.output or "urdf/three_link_human.urdf")
+        path = write_reduced_urdf(output, height=args.height, weight=args.weight)
     print(f"wrote {path}")
     print(Robot.from_urdf(path).name, "loads:", ", ".join(Robot.from_urdf(path).joint_names))
     return 0
@@ -342,7 +350,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     reduce.add_argument("--height", type=float, default=1.80, help="height [m] (default 1.80)")
     reduce.add_argument("--weight", type=float, default=75.0, help="mass [kg] (default 75)")
-    reduce.add_argument("--output", default="urdf/three_link_human.urdf", help="URDF file to write")
+    reduce.add_argument(
+        "--two-link",
+        action="store_true",
+        help="the two-link robot of the same mass and height (the knee locked straight)",
+    )
+    reduce.add_argument(
+        "--output",
+        help="URDF file to write (default urdf/three_link_human.urdf, "
+        "or urdf/two_link_human.urdf with --two-link)",
+    )
     reduce.set_defaults(func=cmd_model_reduce)
 
     library = sub.add_parser("library", help="build, describe or plot a trajectory library")

@@ -176,6 +176,9 @@ def test_quick_report_files_and_numbers(
         isinstance(g["met"], bool) for g in results["goals"].values()
     )
     assert results["total_seconds"] < 300.0
+    # Issue 8's section is there, after the two-link ones, on the three-link human.
+    assert results["three_link"]["model"]["joints"] == ["ankle", "knee", "hip"]
+    assert "## Beyond two links: the three-link human (issue 8)" in report
 
 
 def test_interrupted_report_leaves_the_old_one(
@@ -199,6 +202,33 @@ def test_unwritable_output_is_one_clear_error(
     blocker.write_text("x")
     with pytest.raises(ValueError, match="cannot write the report"):
         reproduce(blocker / "reports", quick=True, library=small_library)
+
+
+@pytest.mark.slow
+def test_three_link_section_leaves_the_two_link_numbers_alone(
+    tmp_path: Path, quick_report: tuple[Path, dict, list], small_library: TrajectoryLibrary
+) -> None:
+    """The same quick report without issue 8's section: every two-link figure but the timings."""
+    _, with_section, _ = quick_report
+    without = reproduce(tmp_path, quick=True, library=small_library, three_link=False)
+    assert "three_link" not in without
+
+    def figures(results: dict) -> dict:
+        timing = ("step_time", "seconds", "started", "report_time", "recording")
+        text = json.dumps({k: v for k, v in results.items() if k != "three_link"})
+
+        def strip(obj: object) -> object:
+            if isinstance(obj, dict):
+                return {k: strip(v) for k, v in obj.items() if not any(t in k for t in timing)}
+            if isinstance(obj, list):
+                return [strip(v) for v in obj]
+            return obj
+
+        return strip(json.loads(text))
+
+    a, b = figures(with_section), figures(without)
+    a.pop("plots"), b.pop("plots")
+    assert a == b
 
 
 @pytest.mark.slow

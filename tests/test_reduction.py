@@ -293,3 +293,15 @@ def test_bad_method_and_gender_are_one_sentence():
         reduction.two_link_equivalent(method="bogus")
     with pytest.raises(reduction.ReductionError, match="gender must be"):
         reduction.reduced_human(gender="x")
+
+
+def test_cli_writes_both_bundled_models(tmp_path, capsys):
+    from rt_balance.cli import main
+
+    three, two = tmp_path / "three.urdf", tmp_path / "two.urdf"
+    assert main(["model", "reduce", "--output", str(three)]) == 0
+    assert main(["model", "reduce", "--two-link", "--output", str(two)]) == 0
+    assert three.read_text() == bundled_urdf("three_link_human").read_text()
+    assert two.read_text() == bundled_urdf("two_link_human").read_text()
+    out = capsys.readouterr().out
+    assert "ankle, knee, hip" in out and "ankle, hip" in out
