@@ -11,14 +11,16 @@ Notation (N knots, the robot's sizes nx, nu, m = nu + nx)::
 
 Each SQP iteration linearises the defects and the foot rows (one
 ``Robot.trajectory_derivatives`` call) at the current z and solves one sparse QP in
-the new point z+ itself (not the step), so that the previous QP solution is a good
-warm start and the box bounds never change. The cost is quadratic, so its Hessian
-(block diagonal, constant) is exact for the cost; but the Lagrangian's curvature
-from the dynamics (their second derivatives weighted by the multipliers, which are
-large here) is left out: the method is constrained Gauss-Newton and converges
-linearly. (The exact Lagrangian
-Hessian is strongly indefinite knot by knot, so a convex QP cannot carry it.) The
-step ``z+ - z`` is globalised by the l1 merit function
+the new point z+ itself (not the step), so that the box bounds never change. The QP
+is solved by the banded interior point of :mod:`rt_balance.trajopt.interior_qp`;
+where that fails to converge (a QP that is infeasible, or nearly so), by proxsuite's
+sparse backend, whose verdict (primal infeasible) the SQP reports. The cost is
+quadratic, so its Hessian (block diagonal, constant) is exact for the cost; but the
+Lagrangian's curvature from the dynamics (their second derivatives weighted by the
+multipliers, which are large here) is left out: the method is constrained
+Gauss-Newton and converges linearly. (The exact Lagrangian Hessian is strongly
+indefinite knot by knot, so a convex QP cannot carry it.) The step ``z+ - z`` is
+globalised by the l1 merit function
 
     phi(z) = J(z) + mu (||d(z)||_1 + ||max(0, c(z))||_1 + ||box violation(z)||_1)
 
@@ -40,6 +42,7 @@ import numpy as np
 import proxsuite
 import scipy.sparse as sp
 
+from rt_balance.trajopt.interior_qp import InteriorPointQp
 from rt_balance.trajopt.problem import Problem, Status, TrajectoryResult
 
 __all__ = ["solve_sqp"]
@@ -58,8 +61,6 @@ _QP_EPS_INFEASIBLE = 1e-6
 """Primal-infeasibility threshold: proxsuite's default (1e-4) flags feasible QPs here."""
 _MU_MIN = 1.0
 """Least l1 penalty weight of the merit."""
-_RESTORE_STEPS = 3
-"""Least-correction steps tried once stationary but not yet feasible to ``tol``."""
 _MEMORY = 4
 """Non-monotone line search: a step must improve on the worst of this many last merits."""
 
@@ -137,9 +138,9 @@ class _Transcription:
         b_c = np.broadcast_to(u_col[:, None, :], (N, nx, nu)).ravel()
         a_r = np.broadcast_to(r[1:, :, None], (N - 1, nx, nx)).ravel()
         a_c = np.broadcast_to(x_col[:-1, None, :], (N - 1, nx, nx)).ravel()
-        self.A_eq, self._a_perm = _pattern(
-            np.concatenate((eye_r, b_r, a_r)), np.concatenate((eye_c, b_c, a_c)), (N * nx, self.n)
-        )
+        e_rows = np.concatenate((eye_r, b_r, a_r))
+        e_cols = np.concatenate((eye_c, b_c, a_c))
+        self.A_eq, self._a_perm = _pattern(e_rows, e_cols, (N * nx, self.n))
         self._a_vals = np.empty(self._a_perm.size)
         self._a_vals[: N * nx] = 1.0
 
@@ -166,6 +167,25 @@ class _Transcription:
         self.l = np.concatenate((self.z_lower, np.full(N * nr, -np.inf)))
         self.u = np.concatenate((self.z_upper, np.zeros(N * nr)))
 
+        # The interior point works in the KKT order (u_k, y_k, x_{k+1}) knot by knot.
+        block = m + nx
+        var_order = np.empty((N, m), dtype=np.intp)
+        var_order[:, :nu] = k[:, None] * block + np.arange(nu)
+        var_order[:, nu:] = k[:, None] * block + m + np.arange(nx)
+        eq_order = k[:, None] * block + nu + np.arange(nx)
+        H_coo = self.H.tocoo()
+        self._h_vals = H_coo.data
+        self.ipm = InteriorPointQp(
+            self.n,
+            H_coo.row,
+            H_coo.col,
+            e_rows,
+            e_cols,
+            np.concatenate((cu_r, cx_r)) - self.n,
+            np.concatenate((cu_c, cx_c)),
+            var_order.ravel(),
+            eq_order.ravel(),
+        )
         self.qp = proxsuite.proxqp.sparse.QP(self.n, N * nx, self.n + N * nr)
         s = self.qp.settings
         s.eps_abs = _QP_EPS
@@ -177,6 +197,7 @@ class _Transcription:
         s.eps_primal_inf = _QP_EPS_INFEASIBLE
         s.verbose = False
         self._initialised = False
+        self.qp_iterations = 0
 
     # ---------------------------------------------------------------- variables
 
@@ -223,20 +244,16 @@ class _Transcription:
 
     # ---------------------------------------------------------------------- QP
 
-    def solve_qp(
-        self, z: np.ndarray, lin: _Linearisation, restore: bool = False
-    ) -> tuple[str, np.ndarray, float]:
+    def solve_qp(self, z: np.ndarray, lin: _Linearisation) -> tuple[str, np.ndarray, float]:
         """Solve the QP linearised at z.
 
         Args:
             z: (N m,) the point. lin: its linearisation.
-            restore: Minimise ``||z+ - z||_H`` instead of the cost: the least
-                correction that meets the linearised constraints (Newton's method
-                on the constraints alone, quadratically convergent).
 
         Returns:
-            status: proxsuite's status name; z_new: (N m,) the QP's solution;
-            multiplier: its largest multiplier (inf-norm of y and z).
+            status: ``SOLVED``, or when the interior point fails, proxsuite's
+            status name less its ``PROXQP_`` prefix (``PRIMAL_INFEASIBLE``, ...);
+            z_new: (N m,) the QP's solution; multiplier: its largest multiplier.
         """
         N, nx = self.N, self.nx
         self._a_vals[N * nx : N * nx + lin.B.size] = -lin.B.ravel()
@@ -247,18 +264,31 @@ class _Transcription:
         self.C.data[:] = self._c_vals[self._c_perm]
         b = self.A_eq @ z - (lin.xs[1:] - lin.f).ravel()
         self.u[self.n :] = (self.C @ z)[self.n :] - lin.c.ravel()
+        ipm = self.ipm.solve(
+            self._h_vals,
+            self.g,
+            self._a_vals,
+            b,
+            self.z_lower,
+            self.z_upper,
+            self._c_vals[self.n :],
+            self.u[self.n :],
+            z,
+        )
+        self.qp_iterations = ipm.iterations
+        if ipm.converged:
+            multiplier = float(max(np.abs(ipm.y).max(), np.abs(ipm.lam).max()))
+            return "SOLVED", ipm.x, multiplier
+        log.debug("interior point did not converge in %d iterations: proxsuite", ipm.iterations)
         if not self._initialised:
             self.qp.init(self.H, self.g, self.A_eq, b, self.C, self.l, self.u)
-            self.qp.settings.initial_guess = (
-                proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            )
             self._initialised = True
         else:
-            g = -(self.H @ z) if restore else self.g
-            self.qp.update(g=g, A=self.A_eq, b=b, C=self.C, u=self.u)
+            self.qp.update(A=self.A_eq, b=b, C=self.C, u=self.u)
         self.qp.solve()
         res = self.qp.results
-        status = res.info.status.name
+        self.qp_iterations = res.info.iter
+        status = res.info.status.name.removeprefix("PROXQP_")
         multiplier = float(max(np.abs(res.y).max(), np.abs(res.z).max()))
         return status, res.x.copy(), multiplier
 
@@ -273,21 +303,6 @@ def _pattern(
     matrix = order.copy()
     matrix.data[:] = 0.0
     return matrix, perm
-
-
-def _restore(
-    tr: _Transcription, z: np.ndarray, lin: _Linearisation, tol: float
-) -> tuple[np.ndarray, _Linearisation]:
-    """Least-correction steps towards feasibility from a stationary point, while they help."""
-    for _ in range(_RESTORE_STEPS):
-        status, z_new, _ = tr.solve_qp(z, lin, restore=True)
-        trial = tr.linearise(z_new) if status == "PROXQP_SOLVED" else None
-        if trial is None or trial.worst >= lin.worst:
-            break
-        z, lin = z_new, trial
-        if lin.worst < tol:
-            break
-    return z, lin
 
 
 def _guess(
@@ -409,15 +424,15 @@ def _sqp(
     it = 0
     for it in range(1, max_iter + 1):
         qp_status, z_qp, multiplier = tr.solve_qp(z, lin)
-        if qp_status == "PROXQP_PRIMAL_INFEASIBLE":
+        if qp_status == "PRIMAL_INFEASIBLE":
             status = Status.INFEASIBLE
             message = (
                 f"the QP of SQP iteration {it} is primal infeasible: no trajectory near "
                 f"this one meets the limits (violation {lin.worst:.2e})."
             )
             break
-        solved = qp_status == "PROXQP_SOLVED"
-        if not (solved or qp_status == "PROXQP_MAX_ITER_REACHED") or not np.all(np.isfinite(z_qp)):
+        solved = qp_status == "SOLVED"
+        if not (solved or qp_status == "MAX_ITER_REACHED") or not np.all(np.isfinite(z_qp)):
             status = Status.NUMERICAL_FAILURE
             message = f"the QP of SQP iteration {it} ended with {qp_status}."
             break
@@ -426,8 +441,6 @@ def _sqp(
         step = float(np.abs(dz).max())
         decrease = -float(tr.gradient(z) @ dz)
         stationary = solved and (step < tol or abs(decrease) <= rtol * (1.0 + abs(lin.cost)))
-        if stationary and lin.worst >= tol:
-            z, lin = _restore(tr, z, lin, tol)
         if stationary and lin.worst < tol:
             status = Status.FEASIBLE
             message = f"converged in {it} SQP iterations (last step {step:.1e})."
@@ -450,7 +463,7 @@ def _sqp(
             step,
             alpha,
             mu,
-            tr.qp.results.info.iter,
+            tr.qp_iterations,
         )
         if trial is None:
             if lin.worst < tol:
