@@ -159,11 +159,12 @@ class _CostMeter:
 def quiet_gc() -> Iterator[None]:
     """Keep the cyclic garbage collector's full passes out of a real-time section.
 
-    One full collection, then :func:`gc.freeze` moves every object alive to the
-    permanent generation (collections during the section skip it); on exit
-    :func:`gc.unfreeze` gives them back. Collection stays enabled throughout.
+    :func:`gc.freeze` moves every tracked object to the permanent generation
+    (collections during the section skip it) and on exit :func:`gc.unfreeze`
+    gives them back. Both are O(1): no collection is forced at the start (one
+    costs as much as the pass it avoids), so garbage made before the section
+    waits until after it. Collection stays enabled throughout.
     """
-    gc.collect()
     gc.freeze()
     try:
         yield
