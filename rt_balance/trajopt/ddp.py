@@ -86,6 +86,9 @@ class DdpSettings:
             run until the expected merit reduction falls below
             ``switch (1 + |merit|)``; from then on, and for the returned gains, the
             exact DDP expansion with ``V_x . f_zz``. ``inf``: exact throughout.
+        inner_tol: While a limit is violated, the multipliers are updated as soon
+            as the expected merit reduction falls below ``inner_tol (1 + |merit|)``
+            (the inner problem needs solving to ``tol`` only once they are met).
         active_weight: ``rho`` of ``rho c_u'c_u`` added to Q_uu across the foot
             rows active at the last backward pass [cost/(N m)^2]; it leaves the
             knot QP's solution alone and keeps its Hessian positive definite.
@@ -102,6 +105,7 @@ class DdpSettings:
     reg_max: float = 1e8
     max_outer: int = 30
     switch: float = 1e-4
+    inner_tol: float = 1e-7
     active_weight: float = 1.0
 
 
@@ -636,11 +640,15 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
                     iterations,
                 )
             merit, expected = step
-            small = expected <= tol * (1.0 + abs(merit))
-            if small and exact:
+            scale = 1.0 + abs(merit)
+            if expected <= tol * scale and exact:
                 converged = True
                 break
-            exact = exact or expected <= s.switch * (1.0 + abs(merit))
+            if expected <= s.inner_tol * scale:
+                foot, state = ddp.violations()
+                if foot > s.foot_tol or state > s.state_tol:
+                    break  # near the inner optimum but off the limits: update multipliers.
+            exact = exact or expected <= s.switch * scale
         foot, state = ddp.violations()
         log.debug(
             "DDP outer %d: %d iterations, merit %.6g, foot %.2e, state %.2e, mu %.1e/%.1e",

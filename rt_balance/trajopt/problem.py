@@ -263,9 +263,11 @@ class TrajectoryResult:
         push: (N, 2) the push profile solved for. x_d: (N+1, nx) the targets.
         violation: Largest violation per constraint family (see Problem.violation).
         solver: Which solver produced it ("sqp", "ddp").
-        multipliers: The DDP's augmented-Lagrangian state at the solution
-            (``lam_foot`` (N, 3), ``lam_up``/``lam_lo`` (N, nx), ``mu_foot``,
-            ``mu_state``), handed to a warm-started DDP of a neighbouring problem.
+        multipliers: The DDP's multipliers at the solution: ``lam_foot`` (N, 3) of
+            the foot rows (its knot QPs'), ``lam_up``/``lam_lo`` (N, nx) of the
+            state box on x_1..x_N and the penalties ``mu_foot``, ``mu_state`` (its
+            augmented Lagrangian's), handed to a warm-started DDP of a neighbouring
+            problem.
     """
 
     xs: np.ndarray
