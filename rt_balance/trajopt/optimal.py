@@ -20,12 +20,27 @@ import numpy as np
 from rt_balance.cost import Cost, lqr
 from rt_balance.robot import Equilibrium, Robot
 from rt_balance.trajopt.ddp import solve_ddp
-from rt_balance.trajopt.problem import DEFAULT_HORIZON, Problem, Status, TrajectoryResult
+from rt_balance.trajopt.problem import (
+    COP_MARGIN,
+    DEFAULT_HORIZON,
+    Problem,
+    Status,
+    TrajectoryResult,
+)
 from rt_balance.trajopt.transcription import solve_sqp
 
 __all__ = ["optimal_trajectory"]
 
 log = logging.getLogger(__name__)
+
+_INIT_TOL = 1e-4
+"""Violation [state and torque units] at which the initializer hands over to the DDP."""
+_INIT_RTOL = 1e-3
+"""Relative cost decrease per SQP step below which the initializer hands over.
+
+The SQP is Gauss-Newton and converges linearly; the DDP, exact near the
+solution, finishes in a few iterations from here (42 N head push: 12 SQP
+iterations instead of 28, the DDP 5 either way)."""
 
 
 def optimal_trajectory(
@@ -37,6 +52,8 @@ def optimal_trajectory(
     warm_start: TrajectoryResult | None = None,
     cost: Cost | None = None,
     max_iter: int = 100,
+    cop_margin: float = COP_MARGIN,
+    angle_margin: float = 0.0,
 ) -> TrajectoryResult:
     """The optimal trajectory from x0 under a push, with its feedback gains.
 
@@ -49,6 +66,11 @@ def optimal_trajectory(
             its eq. (4) control starts the DDP instead of the SQP initializer.
         cost: The criterion of eq. (1) (default: the paper's).
         max_iter: Most DDP iterations.
+        cop_margin: Margin [m] the trajectory keeps between the centre of pressure
+            and the sole's edges (the run-time torque QP keeps a smaller one, so
+            the feedback has room).
+        angle_margin: Margin [rad] it keeps from the joint-angle limits, which
+            no torque limit protects at run time.
 
     Returns:
         xs (N+1, nx), us (N, nu), K (N, nu, nx) with ``u = us[k] - K[k] (x - xs[k])``,
@@ -61,7 +83,7 @@ def optimal_trajectory(
         ValueError: Bad x0, push, horizon or a warm start of the wrong size.
     """
     start = time.perf_counter()
-    problem = Problem.build(robot, x0, push, horizon, cost)
+    problem = Problem.build(robot, x0, push, horizon, cost, cop_margin, angle_margin)
     if warm_start is not None:
         _check_warm_start(problem, warm_start)
         res = solve_ddp(
@@ -74,7 +96,7 @@ def optimal_trajectory(
         )
         message = f"warm-started {res.message}"
         return replace(res, solve_time=time.perf_counter() - start, message=message)
-    sqp = solve_sqp(problem)
+    sqp = solve_sqp(problem, tol=_INIT_TOL, rtol=_INIT_RTOL)
     log.info("SQP %s in %.2f s: %s", sqp.status, sqp.solve_time, sqp.message)
     if sqp.status is Status.INFEASIBLE:
         # The initializer's verdict: its QP found no trajectory meeting the limits.
@@ -93,6 +115,10 @@ def optimal_trajectory(
         return replace(
             ddp, solve_time=elapsed, iterations=sqp.iterations + ddp.iterations, message=message
         )
+    if sqp.feasible:
+        # The initializer stopped early; finished, it is the answer (without gains).
+        sqp = solve_sqp(problem, sqp.xs, sqp.us)
+        elapsed = time.perf_counter() - start
     if sqp.feasible:
         message = (
             f"DDP refinement failed ({ddp.status}: {ddp.message}); this is the feasible SQP "

@@ -84,8 +84,14 @@ class Problem:
             (the last knot takes the last push's).
         u_d: (N+1, nu) torques that hold each target.
         P: (nx, nx) terminal weight, the LQR value at the last target.
-        x_lower, x_upper: (nx,) state box. u_max: (nu,) torque box.
+        x_lower, x_upper: (nx,) state box (the joint limits tightened by
+            ``angle_margin``, the velocity limits). u_max: (nu,) torque box.
         cop_margin: CoP margin from each sole edge [m] (:data:`COP_MARGIN`).
+        angle_margin: Margin kept from each joint-angle limit [rad]. A trajectory
+            that rides a limit cannot be tracked on the robot without leaving it:
+            the 50 N head-push optimum bends the hip to within 1e-4 rad of its
+            limit, and the library controller following it on the 1 kHz plant
+            passes the limit by a few milliradians.
     """
 
     robot: Robot
@@ -96,6 +102,7 @@ class Problem:
     u_d: np.ndarray
     P: np.ndarray
     cop_margin: float = COP_MARGIN
+    angle_margin: float = 0.0
     x_lower: np.ndarray = field(init=False)
     x_upper: np.ndarray = field(init=False)
     u_max: np.ndarray = field(init=False)
@@ -107,6 +114,12 @@ class Problem:
         self.u_max = r.u_max.copy()
         if not 0.0 <= self.cop_margin < 0.5 * (r.foot.toe - r.foot.heel):
             raise ValueError(f"cop_margin {self.cop_margin} m must lie inside half the sole.")
+        if not 0.0 <= self.angle_margin < 0.5 * float(np.min(r.q_upper - r.q_lower)):
+            raise ValueError(
+                f"angle_margin {self.angle_margin} rad must lie inside half of every joint range."
+            )
+        self.x_lower[: r.nq] += self.angle_margin
+        self.x_upper[: r.nq] -= self.angle_margin
 
     @property
     def toe(self) -> float:
@@ -127,6 +140,7 @@ class Problem:
         horizon: int = DEFAULT_HORIZON,
         cost: Cost | None = None,
         cop_margin: float = COP_MARGIN,
+        angle_margin: float = 0.0,
     ) -> Problem:
         """Set up the problem, checking its input.
 
@@ -138,6 +152,7 @@ class Problem:
             horizon: Number of knots N for a constant push.
             cost: The criterion (default: the paper's, Q = I, R = I).
             cop_margin: CoP margin from each sole edge [m].
+            angle_margin: Margin from each joint-angle limit [rad].
 
         Raises:
             ValueError: A shape, a non-finite value or a push off the link.
@@ -167,7 +182,9 @@ class Problem:
             u_d.append(cache[key][1])
         p_last, r_last = profile[-1]
         P = lqr(robot, robot.equilibrium(float(p_last), float(r_last)), cost).P
-        problem = cls(robot, x0, profile, cost, np.array(x_d), np.array(u_d), P, cop_margin)
+        problem = cls(
+            robot, x0, profile, cost, np.array(x_d), np.array(u_d), P, cop_margin, angle_margin
+        )
         for a in (problem.x0, problem.push, problem.x_d, problem.u_d, problem.P):
             a.flags.writeable = False
         return problem
