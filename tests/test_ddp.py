@@ -59,6 +59,10 @@ def test_small_qp_matches_brute_force():
         # Stationarity with the multipliers of the active rows.
         grad = H @ sol.x + g + A[sol.active].T @ sol.lam
         assert np.abs(grad).max() < 1e-7 * (1.0 + np.abs(g).max())
+        # A guessed working set, right or wrong, gives the same minimiser.
+        for guess in (sol.active, np.array([int(rng.integers(m))])):
+            again = solve_small_qp(H, np.linalg.inv(H), g, A, b, guess)
+            np.testing.assert_allclose(again.x, sol.x, atol=1e-8)
 
 
 def test_active_set_law_keeps_active_rows_as_x_moves():

@@ -104,7 +104,7 @@ class DdpSettings:
     reg_min: float = 1e-9
     reg_max: float = 1e8
     max_outer: int = 30
-    switch: float = 1e-4
+    switch: float = 1e-2
     inner_tol: float = 1e-7
     active_weight: float = 1.0
 
@@ -184,6 +184,7 @@ class _Ddp:
         self.Huu_inv = np.tile(np.eye(nu), (N, 1, 1))
         self.box = np.vstack((np.eye(nu), -np.eye(nu)))
         self.eye_u = np.eye(nu)
+        self.working_sets: list[np.ndarray | None] = [None] * N
         self.x_upper = problem.x_upper - settings.state_margin
         self.x_lower = problem.x_lower + settings.state_margin
         self.reg = settings.reg_min
@@ -256,10 +257,10 @@ class _Ddp:
         push = pb.push.tolist()
         h, toe, heel = self.h, self.toe, self.heel
         limit = -self.s.foot_margin
+        knots = zip(range(self.N), u_ff, self.G, self.xs, push, strict=False)
         try:
-            for k in range(self.N):
-                u = np.minimum(np.maximum(u_ff[k] + self.G[k] @ (x - self.xs[k]), u_min), u_max)
-                p, r = push[k]
+            for k, u_k, G_k, x_k, (p, r) in knots:
+                u = np.minimum(np.maximum(u_k + G_k @ (x - x_k), u_min), u_max)
                 x_next, f = robot.step_and_force(x, u, p, r)
                 fx, fz = f.tolist()
                 moment = float(u[0]) - h * fx
@@ -412,20 +413,31 @@ class _Ddp:
         S[:ix, :ix] = np.eye(ix)
         Qa_all = np.empty_like(self.La)
         Y_all = np.empty((self.N, nu, ix))
-        for k in range(self.N - 1, -1, -1):
-            Ja = self.Ja[k]
-            Qa = self.La[k] + Ja.T @ Va @ Ja
+        # Per-knot views, taken once (indexing costs as much as a 5x5 product here).
+        knots = zip(
+            range(self.N - 1, -1, -1),
+            self.La[::-1],
+            self.Ja[::-1],
+            self.Ja.transpose(0, 2, 1)[::-1],
+            H_add[::-1],
+            A[::-1],
+            b[::-1],
+            strict=True,
+        )
+        S_T = S.T
+        for k, La, Ja, Ja_T, H_k, A_k, b_k in knots:
+            Qa = La + Ja_T @ Va @ Ja
             if self.second_order:
                 Qa[1:, 1:] += np.tensordot(Va[1:, 0], self.J2[k], 1)
-            H = Qa[ix:, ix:] + H_add[k]
+            H = Qa[ix:, ix:] + H_k
             H_inv = _inv_pd(H, k)
-            Y = -H_inv @ Qa[ix:, :ix]
-            if not (A[k] @ Y[:, 0] <= b[k]).all():
-                Y = self._constrained_law(k, H, H_inv, Qa[ix:, 0], Y, A[k], b[k], cz[k, :, :nx])
+            Y = H_inv @ Qa[ix:, :ix]
+            Y *= -1.0
+            if not (A_k @ Y[:, 0] <= b_k).all():
+                Y = self._constrained_law(k, H, H_inv, Qa[ix:, 0], Y, A_k, b_k, cz[k, :, :nx])
             S[ix:] = Y
-            Va = S.T @ Qa @ S
-            Va += Va.T
-            Va *= 0.5
+            # S'Qa S is symmetric to rounding: the recursion keeps Va symmetric.
+            Va = S_T @ Qa @ S
             Qa_all[k] = Qa
             Y_all[k] = Y
         self.kff[:] = Y_all[:, :, 0]
@@ -468,12 +480,13 @@ class _Ddp:
         rhs = np.zeros((A.shape[0], 1 + nx))
         rhs[:, 0] = b
         rhs[n_box:, 1:] = -c_x
-        sol = solve_small_qp(H, H_inv, Qu, A, b)
+        sol = solve_small_qp(H, H_inv, Qu, A, b, self.working_sets[k])
         if sol is None:
             A, rhs = A[:n_box], rhs[:n_box]
             sol = solve_small_qp(H, H_inv, Qu, A, rhs[:, 0])
         if sol is None:
             raise _NotPositiveDefiniteError(f"the torque-box QP failed at knot {k}")
+        self.working_sets[k] = sol.active
         Y = active_set_law(H_inv, A, free, rhs, sol.active)
         Y[:, 0] = sol.x
         for row, lam in zip(sol.active.tolist(), sol.lam.tolist(), strict=True):
@@ -494,7 +507,7 @@ def _inv_pd(A: np.ndarray, k: int) -> np.ndarray:
     """
     n = A.shape[0]
     if n == 2:
-        a, b, c = float(A[0, 0]), float(A[0, 1]), float(A[1, 1])
+        (a, b), (_, c) = A.tolist()
         det = a * c - b * b
         if not (a > 0.0 and det > 1e-14 * a * c):
             raise _NotPositiveDefiniteError(f"Q_uu not positive definite at knot {k}")

@@ -57,13 +57,20 @@ def _working_sets(m: int, size: int) -> np.ndarray:
 
 
 def solve_small_qp(
-    H: np.ndarray, H_inv: np.ndarray, g: np.ndarray, A: np.ndarray, b: np.ndarray
+    H: np.ndarray,
+    H_inv: np.ndarray,
+    g: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    guess: np.ndarray | None = None,
 ) -> SmallQpSolution | None:
     """Minimise ``x'Hx/2 + g'x`` over ``A x <= b`` by enumerating working sets.
 
     Args:
         H: (n, n) the positive-definite Hessian. H_inv: (n, n) its inverse.
         g: (n,) gradient. A: (m, n) rows. b: (m,) right-hand sides.
+        guess: A working set to try first (the last one at the same knot, say);
+            when it meets the optimality conditions nothing else is tried.
 
     Returns:
         The solution, or None when no working set meets every row (the rows
@@ -76,6 +83,16 @@ def solve_small_qp(
     if np.all(r <= slack):
         return SmallQpSolution(x0, np.zeros(0, dtype=np.intp), np.zeros(0))
     HA = H_inv @ A.T
+    if guess is not None and 0 < guess.size <= n:
+        HA_w = HA[:, guess]
+        try:
+            lam = np.linalg.solve(A[guess] @ HA_w, r[guess])
+        except np.linalg.LinAlgError:
+            lam = None
+        if lam is not None and np.all(lam >= -_TOL):
+            x = x0 - HA_w @ lam
+            if np.all(A @ x - b <= slack):
+                return SmallQpSolution(x, guess, np.maximum(lam, 0.0))
     M = A @ HA
     scale = np.abs(np.diag(M))
     for size in range(1, min(n, m) + 1):
