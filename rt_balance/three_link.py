@@ -74,11 +74,13 @@ def library_settings(robot: Robot) -> BuildSettings:
     """Build settings of the three-link default library (a first, small version).
 
     Constant pushes at the head only (one row of the adaptive grid, both
-    directions, the paper's C_limit), up to 60 N, and no instantaneous pushes:
+    directions, the paper's C_limit), up to 40 N, and no instantaneous pushes:
     :class:`BuildSettings`' default ``impulse_velocities`` hold two joint
     velocities each, and the torso rows of 0.3 m steps are the paper's robot's.
+    40 N lies below the bisection limit, so the build meets no infeasible push:
+    with the optimiser of this writing each infeasible one costs minutes.
     """
-    return BuildSettings(r_grid=(round(robot.head, 4),), p_max=60.0, impulse_velocities=())
+    return BuildSettings(r_grid=(round(robot.head, 4),), p_max=40.0, impulse_velocities=())
 
 
 def library_path(robot: Robot, settings: BuildSettings) -> Path:
