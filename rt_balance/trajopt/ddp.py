@@ -302,7 +302,7 @@ class _Ddp:
         """Dynamics and ankle-force Jacobians along the nominal, one robot call for both.
 
         With ``second_order``, also the second derivatives (N, nx|2, nz, nz) by
-        forward differences of the analytic Jacobians (step ``_FD_STEP``).
+        forward differences in x of the analytic Jacobians (step ``_FD_STEP``).
         """
         pb, robot, nx, N = self.pb, self.pb.robot, self.nx, self.N
         self.second_order = second_order
@@ -315,19 +315,21 @@ class _Ddp:
         self.force_z[:, :, nx:] = d.force_u
         if not second_order:
             return
-        for j in range(self.nz):
-            xs, us = self.xs[:N].copy(), self.us.copy()
-            if j < nx:
-                xs[:, j] += _FD_STEP
-            else:
-                us[:, j - nx] += _FD_STEP
-            dj = robot.trajectory_derivatives(xs, us, pb.push)
+        # The dynamics and the ankle force are affine in u: the u-u blocks vanish and
+        # the u-x blocks are the x-u ones transposed, so only x is perturbed.
+        for j in range(nx):
+            xs = self.xs[:N].copy()
+            xs[:, j] += _FD_STEP
+            dj = robot.trajectory_derivatives(xs, self.us, pb.push)
             self.J2[:, :, :nx, j] = (dj.fx - d.fx) / _FD_STEP
             self.J2[:, :, nx:, j] = (dj.fu - d.fu) / _FD_STEP
             self.force_zz[:, :, :nx, j] = (dj.force_x - d.force_x) / _FD_STEP
             self.force_zz[:, :, nx:, j] = (dj.force_u - d.force_u) / _FD_STEP
-        self.J2 = 0.5 * (self.J2 + self.J2.transpose(0, 1, 3, 2))
-        self.force_zz = 0.5 * (self.force_zz + self.force_zz.transpose(0, 1, 3, 2))
+        for second in (self.J2, self.force_zz):
+            xx = second[:, :, :nx, :nx]
+            xx[:] = 0.5 * (xx + xx.transpose(0, 1, 3, 2))
+            second[:, :, :nx, nx:] = second[:, :, nx:, :nx].transpose(0, 1, 3, 2)
+            second[:, :, nx:, nx:] = 0.0
 
     def cost_terms(self) -> tuple[np.ndarray, np.ndarray]:
         """Gradients and Gauss-Newton Hessians of l plus the penalties, all knots.
@@ -425,10 +427,12 @@ class _Ddp:
             strict=True,
         )
         S_T = S.T
+        nz = self.nz
+        J2 = self.J2.reshape(self.N, self.nx, nz * nz) if self.second_order else None
         for k, La, Ja, Ja_T, H_k, A_k, b_k in knots:
             Qa = La + Ja_T @ Va @ Ja
-            if self.second_order:
-                Qa[1:, 1:] += np.tensordot(Va[1:, 0], self.J2[k], 1)
+            if J2 is not None:
+                Qa[1:, 1:] += (Va[1:, 0] @ J2[k]).reshape(nz, nz)
             H = Qa[ix:, ix:] + H_k
             H_inv = _inv_pd(H, k)
             Y = H_inv @ Qa[ix:, :ix]
