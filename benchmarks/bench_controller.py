@@ -29,7 +29,7 @@ from _timing import table
 
 import rt_balance as rb
 from rt_balance.controllers import BalanceController
-from rt_balance.library.store import TrajectoryLibrary
+from rt_balance.library.store import TrajectoryLibrary, existing_default
 from rt_balance.loop import quiet_gc
 from rt_balance.plant import PushProfile, SimulatedRobot
 from rt_balance.recording import Recording
@@ -118,13 +118,18 @@ def _closed_loop(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10_000)
-    parser.add_argument("--library", help="library file (default: the cached default library)")
+    parser.add_argument(
+        "--library", help="library file (default: the default library already built or shipped)"
+    )
     args = parser.parse_args()
     robot = rb.Robot.paper()
-    if args.library:
-        library = TrajectoryLibrary.load(args.library, robot)
-    else:
-        library = TrajectoryLibrary.default(robot)
+    path = args.library or existing_default(robot)
+    if path is None:  # TrajectoryLibrary.default would build one: about an hour here
+        parser.error(
+            "no default library for this model and these build settings: "
+            "run 'rt-balance library build' or pass --library."
+        )
+    library = TrajectoryLibrary.load(path, robot)
     plain = bench(robot, library, args.steps, None)
     with tempfile.TemporaryDirectory() as tmp:
         recorded = bench(robot, library, args.steps, Path(tmp) / "bench.rrd")
