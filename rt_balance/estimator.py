@@ -398,15 +398,7 @@ class Ekf:
             ValueError: ``u_prev`` or ``z`` of the wrong shape, or ``u_prev`` not finite.
 
         """
-        u = np.asarray(u_prev, dtype=float)
-        z = np.array(z, dtype=float)
-        if u.shape != (self.robot.nu,) or z.shape != (self.nz,):
-            raise ValueError(
-                f"u_prev must have shape ({self.robot.nu},) and z ({self.nz},), "
-                f"got {u.shape} and {z.shape}."
-            )
-        if not math.isfinite(sum(u.tolist())):
-            raise ValueError("u_prev is not finite.")
+        u, z = step_arguments(u_prev, z, self.robot.nu, self.nz)
         usable = self._usable(z)
         reason = self._predict(u)
         if reason is None:
@@ -650,6 +642,26 @@ class Ekf:
             reinitialised=reinit,
             resets=self.resets,
         )
+
+
+def step_arguments(
+    u_prev: np.ndarray, z: np.ndarray, nu: int, nz: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Checked float copies of a filter step's ``u(k-1)`` (nu,) [N m] and ``z(k)`` (nz,).
+
+    Raises:
+        ValueError: A wrong shape, or ``u_prev`` not finite (``z`` may be anything).
+
+    """
+    u = np.asarray(u_prev, dtype=float)
+    z = np.array(z, dtype=float)
+    if u.shape != (nu,) or z.shape != (nz,):
+        raise ValueError(
+            f"u_prev must have shape ({nu},) and z ({nz},), got {u.shape} and {z.shape}."
+        )
+    if not math.isfinite(sum(u.tolist())):
+        raise ValueError("u_prev is not finite.")
+    return u, z
 
 
 def _covariance(M: np.ndarray, n: int, name: str) -> np.ndarray:

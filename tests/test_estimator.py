@@ -430,3 +430,29 @@ def test_step_time_guard():
         times.append(time.perf_counter() - t0)
     assert est.resets == 0 and est.used.all()
     assert np.median(times) < 500e-6
+
+
+# ------------------------------------------- the multiple-model estimator
+
+
+@pytest.mark.parametrize("kind", list(FAULTS))
+def test_push_imm_faults_stay_finite(kind):
+    from rt_balance.push_imm import PushImm
+
+    for channel in range(4):
+        t, _xs, _, _, ests = simulate(
+            piecewise(FAULT_PUSH), 2.5, seed=3, fault=FAULTS[kind](channel), ekf=PushImm(ROBOT)
+        )
+        assert all(np.all(np.isfinite(e.y)) and np.all(np.isfinite(e.P_diag)) for e in ests)
+        assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
+
+
+def test_push_imm_is_generic_in_the_number_of_joints():
+    from rt_balance.push_imm import PushImm
+
+    robot = rb.Robot.from_urdf(bundled_urdf("three_link_human"))
+    imm = PushImm(robot)
+    z = np.concatenate((np.zeros(robot.nq), [0.0, robot.total_mass * robot.g]))
+    est = imm.step(np.zeros(robot.nu), z)
+    assert est.x.shape == (6,) and est.y.shape == (8,) and est.used.shape == (5,)
+    assert np.all(np.isfinite(est.y))
