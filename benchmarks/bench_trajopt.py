@@ -22,6 +22,7 @@ Rows:
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import crocoddyl
@@ -131,6 +132,7 @@ def crocoddyl_iteration(shooting, xs, us, iterations: int) -> tuple[float, int]:
 
 
 def main(runs: int) -> None:
+    load_start = os.getloadavg()[0]
     robot = rb.Robot.paper()
     x0 = np.zeros(robot.nx)
     push = (HEAD_PUSH, robot.head)
@@ -173,7 +175,7 @@ def main(runs: int) -> None:
         ("DDP warm-started from the 39.5 N solution", np.array(warm)),
         ("DDP iteration, Gauss-Newton", measure(gn_iteration, reps, warmup=2)),
         ("DDP iteration, exact (second-order dynamics)", measure(exact_iteration, reps, 2)),
-        ("  linearisation (dynamics + active foot rows)", measure(ddp.linearise, reps, 2)),
+        ("  linearisation (dynamics + foot rows, one robot call)", measure(ddp.linearise, reps, 2)),
         ("  backward pass", measure(lambda: ddp.backward(*ddp.cost_terms()), reps, 2)),
         ("  forward pass (one line-search trial)", measure(lambda: ddp.rollout(1.0), reps, 2)),
     ]
@@ -193,6 +195,8 @@ def main(runs: int) -> None:
         rows[2][0]: "<= 3x crocoddyl",
     }
     print(table(rows, "ms", goals))
+    load_end = os.getloadavg()[0]
+    print(f"\nload average (1 min): {load_start:.2f} at the start, {load_end:.2f} at the end")
     print()
     print(
         f"iterations: cold DDP {result.iterations} (SQP and DDP together), "

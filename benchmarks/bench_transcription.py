@@ -4,9 +4,9 @@ Run: python benchmarks/bench_transcription.py [runs]
 
 Each run builds the problem once and solves it from the naive guess (standing
 still). The per-iteration rows split one SQP iteration into its parts: one
-linearisation (dynamics and foot Jacobians at every knot) and one warm-started
-proxsuite QP, measured at the converged point; the first, cold QP of a solve is
-timed on its own.
+linearisation (dynamics and foot Jacobians at every knot, one batched robot call)
+and one QP by the banded interior point, measured at the converged point; the
+first QP of a solve, from standing still, is timed on its own.
 """
 
 import sys
@@ -46,8 +46,8 @@ def main(runs: int = 5) -> None:
         ("cold SQP solve, 42 N head push, N = 300", solve),
         ("SQP solve time / iterations", per_iteration),
         ("linearisation (N knots)", measure(lambda: tr.linearise(z), runs, warmup=1)),
-        ("warm QP at the solution", measure(lambda: tr.solve_qp(z, lin), runs, warmup=1)),
-        ("first QP from standing still (cold)", measure(first_qp, max(2, runs // 2), warmup=0)),
+        ("QP at the solution", measure(lambda: tr.solve_qp(z, lin), runs, warmup=1)),
+        ("first QP from standing still", measure(first_qp, max(2, runs // 2), warmup=0)),
     ]
     print(table(rows, "ms", {"cold SQP solve, 42 N head push, N = 300": "well under 500 ms"}))
     print(

@@ -38,8 +38,10 @@ _STEP_TO_BOUNDARY = 0.995
 """Fraction of the step to the boundary of s, lam >= 0 taken."""
 _DELTA = 1e-10
 """Primal and dual regularisation of the KKT matrix."""
-_DIVERGED = 1e14
-"""An iterate or multiplier beyond this magnitude: the QP is (nearly) infeasible."""
+_DIVERGED = 1e9
+"""An iterate or multiplier beyond this magnitude: the QP is (nearly) infeasible. The
+SQP's QPs have multipliers up to about 1e5 (at the 42 N head push); on infeasible
+ones they grow without bound, past 1e8 within some 15 iterations."""
 
 
 @dataclass(frozen=True)
@@ -158,7 +160,7 @@ class InteriorPointQp:
         *,
         tol: float = 1e-9,
         dual_tol: float = 1e-9,
-        max_iter: int = 60,
+        max_iter: int = 30,
     ) -> IpmResult:
         """Solve the QP from the primal guess x0 (clipped into the box).
 
