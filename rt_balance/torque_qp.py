@@ -22,17 +22,20 @@ rows (proxsuite's box mode breaks warm starts). proxsuite's warm start has one
 more trap: when a limit loosens, the previous point and its multipliers pass
 its stopping test at iteration 0 although the limit is no longer tight, so
 every warm answer is checked for complementarity and, if stale, solved again
-from the previous point with zero duals.
+from the previous point with zero duals. Most solves need no proxsuite at
+all: u_des already inside every limit is its own answer, and a minimiser with
+a single active row (the toe or the heel: about nine in ten of the steps with
+an active limit in the benchmark's recoveries) is the projection onto that
+row, checked against the KKT conditions.
 
 When proxsuite does not return a finite point that meets every row, the
 exact projection of ``u_des`` onto the polytope is computed instead by
 enumerating the active sets of at most ``nu`` rows (``sum_k C(2 nu + 6, k)``
 small solves: 56 for two joints, batched by size: about 0.2 ms), and the
-fallback is counted. If the limits
-admit no torque, the end-of-step rows are dropped first (status
-``"end_infeasible"``); if even the rows at the estimate admit none, the command
-keeps the torque box and puts the centre of pressure as near the sole as the
-box allows (``"infeasible"``).
+fallback is counted. If the limits admit no torque, the end-of-step rows are
+dropped first (status ``"end_infeasible"``); if even the rows at the estimate
+admit none, the command keeps the torque box and puts the centre of pressure
+as near the sole as the box allows (``"infeasible"``).
 
 Cost (the step's budget is 0.5 ms p99): the three robot calls that linearise
 the ankle force at the estimate and at the end of the step take most of a
@@ -82,7 +85,8 @@ class QpResult:
             (a non-finite estimate or u_des), ``"end_infeasible"`` (only the rows
             at the estimate could be met), ``"infeasible"`` (no torque meets the
             limits at the estimate: best effort).
-        fallback: True when the command is not proxsuite's answer.
+        fallback: True when the command comes from the fallback projection, not
+            from the QP (u_des itself, the one-active-row closed form or proxsuite).
         active: Names of the limits the command sits on (``"<joint>_max"``,
             ``"<joint>_min"``, ``"toe"``, ``"heel"``, ``"lift"``, and the same three
             with ``_end`` at the end of the step).
@@ -233,10 +237,14 @@ class TorqueQP:
         max_iter: proxsuite's iteration limit.
         end_rows: Impose the foot rows at the end of the held step too (else
             the ``_end`` rows are copies of the rows at the estimate).
+        one_row: Answer a solve whose minimiser has a single active row in
+            closed form (:func:`_one_active_row`) instead of calling proxsuite
+            (False: proxsuite solves whenever a limit is active).
 
     Attributes:
         fallbacks: Number of solves that fell back to the exact projection.
         solves: Number of solves.
+        closed_forms: Solves answered by the one-active-row closed form.
         stale_warm_starts: Warm starts proxsuite accepted on a stale point (a
             loosened limit kept its multiplier), solved again from zero duals.
     """
@@ -249,6 +257,7 @@ class TorqueQP:
         tightening: float = 1e-6,
         max_iter: int = 50,
         end_rows: bool = True,
+        one_row: bool = True,
     ) -> None:
         if not 0.0 <= cop_margin < 0.5 * min(robot.foot.toe, -robot.foot.heel):
             raise ValueError(f"cop_margin {cop_margin} m must lie in [0, a half of the sole).")
@@ -256,7 +265,10 @@ class TorqueQP:
         self.cop_margin = float(cop_margin)
         self.tightening = float(tightening)
         self.end_rows = bool(end_rows)
+        self.one_row = bool(one_row)
         nu = robot.nu
+        unit = [[float(i == j) for i in range(nu)] for j in range(nu)]
+        self._box_rows = unit + [[-v for v in row] for row in unit]
         self.names = limit_names(robot)
         self._qp = proxsuite.proxqp.dense.QP(nu, 0, nu + 6)
         self._qp.settings.eps_abs = 1e-9
@@ -272,6 +284,7 @@ class TorqueQP:
         self._r_max = float(robot.lengths[robot.push_link])
         self.fallbacks = 0
         self.solves = 0
+        self.closed_forms = 0
         self.stale_warm_starts = 0
 
     def reset(self) -> None:
@@ -279,6 +292,7 @@ class TorqueQP:
         self._initialised = False
         self.fallbacks = 0
         self.solves = 0
+        self.closed_forms = 0
         self.stale_warm_starts = 0
 
     def solve(
@@ -369,7 +383,10 @@ class TorqueQP:
     def _proxsuite(
         self, u_des: list[float], A: list[list[float]], b: list[float]
     ) -> tuple[list[float], str]:
-        """Proxsuite's answer and status; ``"violated"`` if it breaks a true row.
+        """The QP's answer and status, for a ``u_des`` that breaks some limit.
+
+        The closed form when one row is active (``one_row``), else proxsuite's
+        answer; ``"violated"`` if that breaks a true row.
 
         Args:
             u_des: (nu,) desired torque [N m]. A, b: the 6 foot rows ``A u <= b``
@@ -378,6 +395,11 @@ class TorqueQP:
         nu = self.robot.nu
         t = self.tightening
         box = [m - t for m in self._u_max]
+        if self.one_row:
+            u = _one_active_row(u_des, self._box_rows + A, box + box + [v - t for v in b])
+            if u is not None:
+                self.closed_forms += 1
+                return u, "solved"
         upper = box + [v - t for v in b]
         lower = [-v for v in box] + [-_INF] * len(b)
         self._C[nu:] = A
@@ -474,6 +496,38 @@ class TorqueQP:
             self.fallbacks += 1
             log.debug("torque QP fell back (%s)", status)
         return QpResult(np.array(u), status, fallback, tuple(active), time.perf_counter() - t0)
+
+
+def _one_active_row(
+    u_des: list[float], rows: list[list[float]], h: list[float]
+) -> list[float] | None:
+    """The minimiser of ``||u - u_des||^2`` s.t. ``rows u <= h`` when one row is active.
+
+    For a row ``g u <= h_i`` that u_des breaks, the projection of u_des onto its
+    boundary meets the KKT conditions (multiplier ``(g u_des - h_i) / |g|^2 > 0``,
+    the only one) if it meets every other row, and is then the unique minimiser
+    of the strictly convex QP. About 5 us against proxsuite's 10 to 12 warm
+    iterations here.
+
+    Args:
+        u_des: (nu,) desired torque [N m]. rows, h: every row of the QP as
+            nu-float lists and its bound (the box as unit rows), tightened.
+
+    Returns:
+        The minimiser (nu floats), or None if no single row's projection meets
+        the others (two or more rows active: proxsuite's case).
+    """
+    for i, (g, h_i) in enumerate(zip(rows, h, strict=True)):
+        excess = _dot(g, u_des) - h_i
+        norm = _dot(g, g)
+        if not (excess > 0.0 and norm > 0.0):
+            continue
+        step = excess / norm
+        u = [v - step * w for v, w in zip(u_des, g, strict=True)]
+        others = enumerate(zip(rows, h, strict=True))
+        if all(k == i or _dot(row, u) <= h_k for k, (row, h_k) in others):
+            return u
+    return None
 
 
 @functools.cache

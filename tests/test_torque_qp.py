@@ -254,15 +254,34 @@ def test_the_measured_force_anchors_the_foot_rows():
 
 def test_a_loosening_limit_does_not_leave_a_stale_warm_start():
     """proxsuite accepts its previous point when a limit loosens; the QP must not."""
-    qp = TorqueQP(ROBOT, end_rows=False)
+    qp = TorqueQP(ROBOT, end_rows=False, one_row=False)  # proxsuite at every step
     base = np.array([0.05, 0.3, -0.4, -1.5])
     u_prev = np.array([20.0, -30.0])
     for k in range(30):
         x = base + np.array([0.0, 0.0, 0.5, -3.0 + 0.1 * k])  # f_z grows: the toe row loosens
         res = qp.solve(np.array([200.0, 0.0]), x, 20.0, ROBOT.head, u_prev)
-        cold = TorqueQP(ROBOT, end_rows=False).solve(
+        cold = TorqueQP(ROBOT, end_rows=False, one_row=False).solve(
             np.array([200.0, 0.0]), x, 20.0, ROBOT.head, u_prev
         )
         assert np.allclose(res.u, cold.u, atol=1e-6), k
         assert "toe" in res.active
     assert qp.stale_warm_starts > 0
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(u_des=torques, x=states, push=pushes, u_prev=torques)
+def test_the_one_active_row_closed_form_gives_proxsuites_answer(u_des, x, push, u_prev):
+    p, r = push
+    u_prev = np.clip(u_prev, -ROBOT.u_max, ROBOT.u_max)
+    closed = TorqueQP(ROBOT).solve(u_des, x, p, r, u_prev)
+    prox = TorqueQP(ROBOT, one_row=False).solve(u_des, x, p, r, u_prev)
+    assert np.allclose(closed.u, prox.u, rtol=0.0, atol=1e-6)
+
+
+def test_a_single_active_row_skips_proxsuite():
+    qp = TorqueQP(ROBOT)
+    x = np.zeros(ROBOT.nx)
+    res = qp.solve(np.array([200.0, 0.0]), x, 0.0, ROBOT.head, np.zeros(2))
+    assert res.status == "solved" and not res.fallback and "toe" in res.active
+    assert qp.closed_forms == 1 and not qp._initialised  # proxsuite never ran
+    check_limits(res.u, x, 0.0, ROBOT.head)
