@@ -571,6 +571,19 @@ class Robot:
         f = np.array([m * acom[0] - p, m * (acom[2] + self.g)])
         return np.concatenate((q + self.T * v_next, v_next)), f
 
+    def ankle_force_control_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """``df/du`` (2, nu) of the ankle force at the angles q [N per N m].
+
+        The force is affine in u (see :class:`AnkleForceDerivatives`), and its
+        slope ``m J_com(q) M(q)^-1`` (rows x and z) depends on the angles alone.
+        """
+        q = np.asarray(q, dtype=float)
+        pin.computeMinverse(self.model, self.data, q)
+        minv = np.triu(self.data.Minv)  # Pinocchio fills the upper triangle.
+        minv = minv + np.triu(minv, 1).T
+        jcom = pin.jacobianCenterOfMass(self.model, self.data, q)
+        return self.total_mass * jcom[::2] @ minv
+
     def trajectory_derivatives(
         self, xs: np.ndarray, us: np.ndarray, push: np.ndarray
     ) -> TrajectoryDerivatives:

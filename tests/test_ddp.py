@@ -112,6 +112,9 @@ def test_combined_robot_calls_match_the_per_knot_ones(robot):
             (d.force_u[k], force.du),
         ):
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-10)
+        np.testing.assert_allclose(
+            robot.ankle_force_control_jacobian(xs[k, :2]), force.du, rtol=1e-12, atol=1e-10
+        )
         x_next, f = robot.step_and_force(xs[k], us[k], *push[k])
         np.testing.assert_allclose(x_next, robot.step(xs[k], us[k], *push[k]), atol=1e-12)
         np.testing.assert_allclose(f, robot.ankle_force(xs[k], us[k], *push[k]), atol=1e-9)

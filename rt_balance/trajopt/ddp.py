@@ -265,7 +265,7 @@ class _Ddp:
                 fx, fz = f.tolist()
                 moment = float(u[0]) - h * fx
                 if max(moment - toe * fz, heel * fz - moment, F_Z_MIN - fz) > limit:
-                    feasible = self._project(k, x, u, f, p, r)
+                    feasible = self._project(k, x, u, f)
                     if feasible is not None:
                         u = feasible
                         x_next, f = robot.step_and_force(x, u, p, r)
@@ -277,25 +277,21 @@ class _Ddp:
             return None
         return xs, us, force
 
-    def _project(
-        self, k: int, x: np.ndarray, u: np.ndarray, f: np.ndarray, p: float, r: float
-    ) -> np.ndarray | None:
+    def _project(self, k: int, x: np.ndarray, u: np.ndarray, f: np.ndarray) -> np.ndarray | None:
         """Torques nearest u (Q_uu metric of knot k) meeting the box and the foot rows at x.
 
-        The ankle force is affine in u, so its Jacobian at x comes exactly from
-        one force evaluation per control. None when no torques meet them.
+        The ankle force is affine in u with a slope that depends on the angles
+        alone (``Robot.ankle_force_control_jacobian``), so the rows are exact.
+        None when no torques meet them.
         """
-        robot, nu = self.pb.robot, self.nu
-        D = np.empty((2, nu))
-        for i in range(nu):
-            e = u.copy()
-            e[i] += 1.0
-            D[:, i] = robot.ankle_force(x, e, p, r) - f
+        nu = self.nu
+        D = self.pb.robot.ankle_force_control_jacobian(x[: self.pb.robot.nq])
         rows = self.pb.foot_jacobians(np.zeros((2, 0)), D)[1]
         c = self.foot_rows(u[None], f[None])[0]
         A = np.vstack((self.box, rows))
         b = np.concatenate((self.pb.u_max - u, self.pb.u_max + u, -c))
-        sol = solve_small_qp(self.Huu[k], self.Huu_inv[k], np.zeros(nu), A, b)
+        worst = np.array([2 * nu + int(np.argmax(c))])  # the likely working set
+        sol = solve_small_qp(self.Huu[k], self.Huu_inv[k], np.zeros(nu), A, b, worst)
         return None if sol is None else np.clip(u + sol.x, -self.pb.u_max, self.pb.u_max)
 
     def linearise(self, second_order: bool = False) -> None:
