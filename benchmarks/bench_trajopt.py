@@ -5,6 +5,7 @@ Run: python benchmarks/bench_trajopt.py [--runs N]
 Rows:
 * cold solve (SQP + DDP) of the paper's 42 N constant head push, 300 knots;
 * DDP warm-started from the 39.5 N solution (eq. 4 rollout, then DDP);
+* both again in CPU time, which other processes on the machine inflate less;
 * one DDP iteration of ours on the 42 N problem at its solution, in its two
   flavours (Gauss-Newton, and exact with the second derivatives of the dynamics),
   and its parts (linearisation, backward pass, one forward pass);
@@ -138,19 +139,21 @@ def main(runs: int) -> None:
     push = (HEAD_PUSH, robot.head)
     problem = Problem.build(robot, x0, push, HORIZON)
     near = optimal_trajectory(robot, x0, (NEAR_PUSH, robot.head), HORIZON)
-    cold = []
+    cold, cold_cpu = [], []
     result = None
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = optimal_trajectory(robot, x0, push, HORIZON)
         cold.append(time.perf_counter() - t0)
+        cold_cpu.append(time.process_time() - c0)
     assert result is not None and result.feasible, result and result.message
-    warm = []
+    warm, warm_cpu = [], []
     warm_iterations = []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         w = optimal_trajectory(robot, x0, push, HORIZON, warm_start=near)
         warm.append(time.perf_counter() - t0)
+        warm_cpu.append(time.process_time() - c0)
         warm_iterations.append(w.iterations)
     # One of our iterations at the solution, by parts.
     ddp = _Ddp(problem, DdpSettings())
@@ -173,6 +176,8 @@ def main(runs: int) -> None:
     rows = [
         ("cold solve: SQP + DDP, 42 N head push, 300 knots", np.array(cold)),
         ("DDP warm-started from the 39.5 N solution", np.array(warm)),
+        ("  the cold solve in CPU time (the load inflates wall time)", np.array(cold_cpu)),
+        ("  the warm start in CPU time", np.array(warm_cpu)),
         ("DDP iteration, Gauss-Newton", measure(gn_iteration, reps, warmup=2)),
         ("DDP iteration, exact (second-order dynamics)", measure(exact_iteration, reps, 2)),
         ("  linearisation (dynamics + foot rows, one robot call)", measure(ddp.linearise, reps, 2)),
@@ -192,7 +197,7 @@ def main(runs: int) -> None:
     goals = {
         rows[0][0]: "<= 500 ms",
         rows[1][0]: "<= 50 ms",
-        rows[2][0]: "<= 3x crocoddyl",
+        "DDP iteration, Gauss-Newton": "<= 3x crocoddyl",
     }
     print(table(rows, "ms", goals))
     load_end = os.getloadavg()[0]
