@@ -1,11 +1,12 @@
 """Control-limited DDP: the refined optimal trajectory and its neighbouring-optimal gains.
 
 Tassa, Mansard & Todorov, "Control-Limited Differential Dynamic Programming"
-(ICRA 2014), with the limits other than the torque box kept by an augmented
-Lagrangian. Notation (N knots, sizes nx, nu from the robot, knot index k)::
+(ICRA 2014), with the foot rows joining the torque box in each knot's control QP
+and the state limits kept by an augmented Lagrangian. Notation (N knots, sizes
+nx, nu from the robot, knot index k)::
 
     xs (N+1, nx), us (N, nu)              nominal trajectory, x_{k+1} = f(x_k, u_k, p_k, r_k)  (2)
-    J_k = [f_x f_u] (nx, nx+nu)           dynamics Jacobians, robot.step_derivatives
+    J_k = [f_x f_u] (nx, nx+nu)           dynamics Jacobians, robot.trajectory_derivatives
     l(x, u) = T dx'Q dx + T u'R u         running cost of eq. (1), dx = x - x_d,k
     V_N(x) = dx' P dx                     terminal value (LQR at the last target)
 
@@ -19,19 +20,28 @@ Lagrangian. Notation (N knots, sizes nx, nu from the robot, knot index k)::
     (DdpSettings.switch), so the last iterations converge quadratically and the
     gains are those of the exact second-order expansion, as eq. (5) needs.
       du(dx) = k_k + G_k dx  minimising  du'Q_u + du'Q_ux dx + du'Q_uu du / 2
-        k_k: box QP over -u_max - u_k <= du <= u_max - u_k (projected Newton, paper Alg. 1)
-        G_k = -Q_uu,ff^-1 Q_ux,f on the free rows, 0 on the clamped rows
+        subject to the knot's rows over du (small_qp.py, exact active-set enumeration):
+          -u_max - u_k <= du <= u_max - u_k                     torque box
+          c_k + c_x dx + c_u du <= 0                            foot rows of Problem.path
+        k_k: the QP's solution at dx = 0 (the foot rows are exactly affine in u);
+        G_k: its sensitivity with the working set held (small_qp.active_set_law):
+          -Q_uu^-1 Q_ux with no active row, 0 on a clamped torque, and along an
+          active foot row the law that keeps the centre of pressure on that edge
       V_x  = Q_x  + G'Q_uu k + G'Q_u + Q_ux'k
       V_xx = Q_xx + G'Q_uu G + G'Q_ux + Q_ux'G
     Neighbouring-optimal control, eqs. (4)-(5): u = us[k] - K[k] (x - xs[k]),
     K[k] = -du_opt/dx = -G_k (nu, nx).
 
-    Every other limit is a row g(x, u) <= 0 priced in l by the augmented Lagrangian
+    The forward pass clips u to the torque box and, where the foot rows then fail
+    at the rollout's own state, moves u to the nearest torques meeting them, so
+    every iterate keeps the foot flat when it can. The state box on x_1..x_N
+    (q_lower <= q <= q_upper, |v| <= v_max, 2 nx rows a knot) is priced in l by
+    the augmented Lagrangian
       psi(g; lam, mu) = (max(0, lam + mu g)^2 - lam^2) / (2 mu)
-    (gradient max(0, lam + mu g) g', Gauss-Newton Hessian mu g_z'g_z on active rows):
-      state box q_lower <= q <= q_upper, |v| <= v_max on x_1..x_N (2 nx rows a knot),
-      foot rows c(x_k, u_k) <= 0 of Problem.path on k = 0..N-1 (3 rows a knot).
+    (gradient max(0, lam + mu g) g', Gauss-Newton Hessian mu g_z'g_z on active rows).
     Outer loop: lam <- max(0, lam + mu g); mu <- 10 mu when the violation stalls.
+    A foot-row excess the knot QPs cannot remove (an infeasible problem) is
+    penalised by mu_foot c^2 / 2.
 
 The regularisation mu_reg I is added to Q_uu. It rises tenfold when Q_uu is not
 positive definite or a value is not finite (the backward pass is restarted, as
