@@ -1,8 +1,10 @@
 """The optimal trajectory of one balance problem: ``rb.optimal_trajectory`` of DESIGN.md.
 
 Cold start (paper IV.A): the constrained initializer (SQP on the multiple-shooting
-transcription, the role SNOPT plays) from standing still, then DDP from its
-solution for the refined trajectory and the neighbouring-optimal gains of eq. (5).
+transcription, the role SNOPT plays) from standing still, run to a loose tolerance
+(``_INIT_TOL``), then DDP from its solution for the refined trajectory and the
+neighbouring-optimal gains of eq. (5). Should the DDP fail, the SQP is finished to
+its own tolerance and returned without gains.
 
 Warm start (paper IV.B): the neighbouring-optimal control of a nearby trajectory,
 ``u = us[k] - K[k] (x - xs[k])`` (eq. 4, clipped to the torque box), rolled out
