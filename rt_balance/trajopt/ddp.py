@@ -253,7 +253,8 @@ class _Ddp:
 
         The torque box clips u; where the foot rows then fail, u is moved to the
         nearest torques (in the Q_uu metric) meeting them, which the rows being
-        exactly affine in u at the rollout's state makes one small QP.
+        exactly affine in u at the rollout's state makes one small QP. After a
+        knot where no torque meets them, the rest of the rollout is only clipped.
         """
         pb, robot = self.pb, self.pb.robot
         xs = np.empty_like(self.xs)
@@ -268,15 +269,20 @@ class _Ddp:
         h, toe, heel = self.h, self.toe, self.heel
         limit = -self.s.foot_margin
         knots = zip(range(self.N), u_ff, self.G, self.xs, push, strict=False)
+        project = True
         try:
             for k, u_k, G_k, x_k, (p, r) in knots:
                 u = np.minimum(np.maximum(u_k + G_k @ (x - x_k), u_min), u_max)
                 x_next, f = robot.step_and_force(x, u, p, r)
                 fx, fz = f.tolist()
                 moment = float(u[0]) - h * fx
-                if max(moment - toe * fz, heel * fz - moment, F_Z_MIN - fz) > limit:
+                if project and max(moment - toe * fz, heel * fz - moment, F_Z_MIN - fz) > limit:
                     feasible = self._project(k, x, u, f)
-                    if feasible is not None:
+                    if feasible is None:
+                        # No torque keeps the foot flat here: this rollout breaks the
+                        # rows whatever follows, and the merit's penalty judges it.
+                        project = False
+                    else:
                         u = feasible
                         x_next, f = robot.step_and_force(x, u, p, r)
                 us[k], force[k] = u, f
