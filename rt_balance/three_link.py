@@ -182,7 +182,8 @@ class ThreeLinkConfig:
         build_library: Build the three-link library when none exists.
         hold_duration: A push is held when the robot stands this long under it [s].
         limit_tol: Resolution of the largest-held-push search [N].
-        timing_push: Head push of the step-timing run [N]. timing_duration: its length [s].
+        timing_push: Head push of the step-timing runs (EKF, true state) [N].
+            timing_duration: their length [s].
     """
 
     squat_fractions: tuple[float, ...] = (0.25, 0.5, 0.75, 0.95)
@@ -195,7 +196,7 @@ class ThreeLinkConfig:
     build_library: bool = True
     hold_duration: float = 5.0
     limit_tol: float = 1.0
-    timing_push: float = 30.0
+    timing_push: float = 20.0
     timing_duration: float = 5.0
 
     @classmethod
@@ -334,24 +335,34 @@ def three_link_section(
         held[f"{name}_fraction_of_bisection"] = value / bound if bound else None
         log.info("three-link %s holds %.1f N at the head (limit %s N)", name, value, bound)
     out["held"] = held
-    ctrl = BalanceController(robot, library, use_truth=False)
-    trace = simulate(
-        robot,
-        ctrl,
-        PushProfile.constant(cfg.timing_push, robot.head),
-        cfg.timing_duration,
-        seed=seed,
+    out["step_time"], out["step_time_truth"] = (
+        _step_time(robot, library, cfg, seed, use_truth) for use_truth in (False, True)
     )
-    out["step_time"] = {
+    return out
+
+
+def _step_time(
+    robot: Robot, library: TrajectoryLibrary, cfg: ThreeLinkConfig, seed: int, use_truth: bool
+) -> dict[str, Any]:
+    """Wall time of the controller's steps [s] in one run under the timing push, with the load."""
+    from rt_balance.controllers import BalanceController
+    from rt_balance.experiments import simulate
+    from rt_balance.plant import PushProfile
+
+    ctrl = BalanceController(robot, library, use_truth=use_truth)
+    push = PushProfile.constant(cfg.timing_push, robot.head)
+    trace = simulate(robot, ctrl, push, cfg.timing_duration, seed=seed)
+    return {
         "push": cfg.timing_push,
         "duration": cfg.timing_duration,
+        "use_truth": use_truth,
         "balanced": trace.balanced,
+        "steps": int(trace.compute.size),
         "p50": float(np.percentile(trace.compute, 50)),
         "p99": float(np.percentile(trace.compute, 99)),
         "max": float(trace.compute.max()),
         "load": round(os.getloadavg()[0], 2),
     }
-    return out
 
 
 def goals(section: dict[str, Any]) -> dict[str, Any]:
@@ -536,13 +547,15 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
             f"r = {', '.join(str(v) for v in s.get('r_grid', []))} m only, up to "
             f"{s.get('p_max')} N each way, C_limit {s.get('c_limit')}, no instantaneous pushes."
         )
-        st = section["step_time"]
-        lines.append(
-            f"Controller step with the EKF under {st['push']:g} N at the head for "
-            f"{st['duration']:g} s ({'stood' if st['balanced'] else 'fell'}): p50 "
-            f"{1e3 * st['p50']:.3f} ms, p99 {1e3 * st['p99']:.3f} ms, max "
-            f"{1e3 * st['max']:.2f} ms (load average {st['load']:g})."
-        )
+        for key, mode in (("step_time", "the EKF"), ("step_time_truth", "the true state")):
+            st = section[key]
+            lines.append(
+                f"Controller step with {mode} under {st['push']:g} N at the head for "
+                f"{st['duration']:g} s ({'stood' if st['balanced'] else 'fell'}; "
+                f"{st['steps']} steps): p50 {1e3 * st['p50']:.3f} ms, p99 "
+                f"{1e3 * st['p99']:.3f} ms, max {1e3 * st['max']:.2f} ms (load average "
+                f"{st['load']:g} on {os.cpu_count()} cores)."
+            )
     g = section["goals"]
     lines += ["", "| goal (issue 8) | measured | met |", "|---|---|---|"]
     bend = g["squat_knee_bend"]["value"]

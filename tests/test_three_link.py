@@ -109,8 +109,11 @@ def test_quick_section_figures(tmp_path: Path, small_library: TrajectoryLibrary)
         falls = held[f"{name}_falls_at"]
         assert falls is None or 0.0 < falls - held[name] <= cfg.limit_tol
     assert held["library_truth"] >= 15.0
+    for key in ("step_time", "step_time_truth"):
+        step = section[key]
+        assert 0.0 < step["p50"] <= step["p99"] <= step["max"]
+        assert step["steps"] == round(step["duration"] / 0.01) or not step["balanced"]
     step = section["step_time"]
-    assert 0.0 < step["p50"] <= step["p99"] <= step["max"]
     assert section["goals"]["step_p99"]["met"] == (step["p99"] <= three_link.STEP_GOAL)
     # A library handed in carries no build record: the build goal is not claimed.
     assert section["library"]["build"] is None
