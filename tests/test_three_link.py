@@ -15,7 +15,7 @@ from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.robot import Robot, bundled_urdf
 
 SQUAT_PUSH = 30.0
-"""A large forward head push for the three-link human [N] (its bisection limit is near 45 N)."""
+"""A large forward head push for the three-link human [N] (half its bisection limit, over 60 N)."""
 
 SHORT = 100
 """Knots of the test's trajectories: 1 s, enough for the knee's excursion (about 0.3 s)."""
