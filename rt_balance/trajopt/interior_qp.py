@@ -160,7 +160,7 @@ class InteriorPointQp:
         *,
         tol: float = 1e-9,
         dual_tol: float = 1e-9,
-        max_iter: int = 30,
+        max_iter: int = 50,
     ) -> IpmResult:
         """Solve the QP from the primal guess x0 (clipped into the box).
 

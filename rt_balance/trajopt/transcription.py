@@ -282,6 +282,9 @@ class _Transcription:
         log.debug("interior point did not converge in %d iterations: proxsuite", ipm.iterations)
         if not self._initialised:
             self.qp.init(self.H, self.g, self.A_eq, b, self.C, self.l, self.u)
+            self.qp.settings.initial_guess = (
+                proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            )
             self._initialised = True
         else:
             self.qp.update(A=self.A_eq, b=b, C=self.C, u=self.u)
@@ -331,7 +334,7 @@ def solve_sqp(
     xs: np.ndarray | None = None,
     us: np.ndarray | None = None,
     *,
-    max_iter: int = 50,
+    max_iter: int = 100,
     tol: float = 1e-8,
     rtol: float = 1e-6,
 ) -> TrajectoryResult:
