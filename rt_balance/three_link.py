@@ -205,7 +205,7 @@ class ThreeLinkConfig:
         if not quick:
             return cls()
         return cls(
-            squat_fractions=(0.25, 0.7),
+            squat_fractions=(0.25, 0.5),
             squat_pushes=(10.0, 30.0),
             squat_horizon=100,
             compute_limits=False,
