@@ -135,3 +135,14 @@ def test_process_pool_and_dask_match_the_local_build(robot, tmp_path):
     for other in (pool, dask):
         for name in ("xs", "us", "K", "region", "push"):
             np.testing.assert_array_equal(local.arrays[name], other.arrays[name])
+
+
+def test_default_instantaneous_pushes_fit_any_chain():
+    """Two values name the first and the last joint: the knee of the three-link human gets zero."""
+    three = rb.Robot.from_urdf(rb.robot.bundled_urdf("three_link_human"))
+    tasks = build._tasks(three, BuildSettings())
+    starts = [args[1] for name, _, args in tasks if "impulse" in name]
+    assert [list(x0[three.nq :]) for x0 in starts][-1] == [0.5, 0.0, -3.0]
+    assert all(np.all(x0[: three.nq] == 0.0) for x0 in starts)
+    with pytest.raises(ValueError, match="needs 3 values"):
+        build._tasks(three, BuildSettings(impulse_velocities=((0.1, 0.2, 0.3, 0.4),)))

@@ -71,8 +71,10 @@ class BuildSettings:
         uniform_p_step: Push step of the uniform grid (IV.A) [N].
         adaptive: Build constant pushes on the adaptive grid (else the uniform grid).
         impulse_velocities: Initial joint velocities of the instantaneous pushes
-            [rad/s], each a tuple of nv values.
-        recovery_angles: Initial joint angles of the recovery trajectories [rad].
+            [rad/s], each a tuple of nv values, or of two for the first and the
+            last joint (the others zero).
+        recovery_angles: Initial joint angles of the recovery trajectories [rad],
+            nq values each, or two as for the velocities.
     """
 
     horizon: int = 300
@@ -347,9 +349,9 @@ def _tasks(robot: Robot, settings: BuildSettings) -> list[tuple[str, Callable[..
         for s in starts:
             x0 = np.zeros(robot.nx)
             if kind == "impulse":
-                x0[robot.nq :] = s
+                x0[robot.nq :] = _per_joint(robot, s, "impulse velocity")
             else:
-                x0[: robot.nq] = s
+                x0[: robot.nq] = _per_joint(robot, s, "recovery angle")
             tasks.append(
                 (
                     f"{kind} {list(s)}",
@@ -358,6 +360,24 @@ def _tasks(robot: Robot, settings: BuildSettings) -> list[tuple[str, Callable[..
                 )
             )
     return tasks
+
+
+def _per_joint(robot: Robot, values: tuple[float, ...], what: str) -> np.ndarray:
+    """(nq,) one value per joint: as given, or two values for the first and the last joint.
+
+    Two values (ankle, hip) fit any chain: the joints between them get zero, so the
+    default instantaneous pushes of the two-link robot serve the three-link human.
+    """
+    v = np.asarray(values, dtype=float)
+    if v.shape == (robot.nq,):
+        return v
+    if v.shape == (2,):
+        out = np.zeros(robot.nq)
+        out[0], out[-1] = v
+        return out
+    raise ValueError(
+        f"a {what} needs {robot.nq} values (or 2: the first and the last joint), got {len(v)}."
+    )
 
 
 def _run_task(fn: Callable[..., Chain], args: tuple) -> Chain:
