@@ -181,20 +181,24 @@ class _Solver:
         return self.problems[p]
 
     def optimal(self, p: float) -> TrajectoryResult | None:
-        """The optimal trajectory for push p, or None if infeasible."""
+        """The optimal trajectory for push p, or None if infeasible.
+
+        The first push of a chain is solved from standing still (initializer, then
+        DDP); every later one by DDP warm-started from the nearest solved push
+        (IV.B), and a push where that DDP finds no feasible trajectory ends the
+        growth, as in the paper ("until ... DDP can not find a feasible optimal
+        solution"). A cold initializer there as well cost minutes per push at the
+        end of each chain, where the pushes are beyond recovery.
+        """
         if p not in self.cache:
-            warm = None
-            if self.cache:
-                near = min(self.cache, key=lambda q: abs(q - p))
-                warm = self.cache[near]
+            solved = [q for q, res in self.cache.items() if res is not None]
+            warm = self.cache[min(solved, key=lambda q: abs(q - p))] if solved else None
             if warm is None:
                 res = self._optimal(self.robot, self.x0, (p, self.r), self.settings.horizon)
             else:
                 res = self._optimal(
                     self.robot, self.x0, (p, self.r), self.settings.horizon, warm_start=warm
                 )
-                if not res.feasible:
-                    res = self._optimal(self.robot, self.x0, (p, self.r), self.settings.horizon)
             self.solves += 1
             self.cache[p] = res if res.feasible else None
         return self.cache[p]
