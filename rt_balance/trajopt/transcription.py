@@ -366,8 +366,9 @@ def solve_sqp(
         bring the violation below ``tol`` (a statement about the linearisation at
         the iterate: near the edge of what the robot survives it can be
         conservative); MAX_ITERATIONS at the iteration limit; NUMERICAL_FAILURE
-        when the QP solver fails otherwise. When a QP fails, the problem is tried
-        once more from the solution with half the push force and half x_0. The
+        when the QP solver fails otherwise. When a QP fails, or the iteration
+        limit comes before the limits are met, the problem is tried once more
+        from the solution with half the push force and half x_0. The
         arrays are always finite.
 
     Raises:
@@ -380,7 +381,8 @@ def solve_sqp(
     t0 = time.perf_counter()
     xs, us = _guess(problem, xs, us)
     res = _sqp(problem, xs, us, max_iter, tol, rtol)
-    if res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE):
+    stuck = res.status is Status.MAX_ITERATIONS and max(res.violation.values()) > tol
+    if stuck or res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE):
         res = _continuation(problem, res, max_iter, tol, rtol)
     return replace(res, solve_time=time.perf_counter() - t0)
 
