@@ -365,7 +365,9 @@ def solve_sqp(
         INFEASIBLE when a QP subproblem is primal infeasible or the merit cannot
         bring the violation below ``tol`` (a statement about the linearisation at
         the iterate: near the edge of what the robot survives it can be
-        conservative); MAX_ITERATIONS at the iteration limit; NUMERICAL_FAILURE
+        conservative), or when the iteration limit comes, from the full and from
+        half the push, before the limits are met (as conservative); MAX_ITERATIONS
+        at the iteration limit with the limits met but not yet stationary; NUMERICAL_FAILURE
         when the QP solver fails otherwise. When a QP fails, or the iteration
         limit comes before the limits are met, the problem is tried once more
         from the solution with half the push force and half x_0. The
@@ -384,6 +386,14 @@ def solve_sqp(
     stuck = res.status is Status.MAX_ITERATIONS and max(res.violation.values()) > tol
     if stuck or res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE):
         res = _continuation(problem, res, max_iter, tol, rtol)
+    worst = max(res.violation.values())
+    if res.status is Status.MAX_ITERATIONS and worst > tol:
+        res = replace(
+            res,
+            status=Status.INFEASIBLE,
+            message=f"infeasible as far as the SQP can tell: {res.message[:-1]}, "
+            f"and the limits are still off by {worst:.1e}.",
+        )
     return replace(res, solve_time=time.perf_counter() - t0)
 
 
