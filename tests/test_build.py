@@ -44,11 +44,21 @@ def test_regions_tile_the_pushes(small, robot):
     assert (a["kind"] == 1).sum() == 1
 
 
-def test_every_library_trajectory_is_feasible(small, robot):
+def test_every_library_trajectory_is_feasible_with_its_margins(small, robot):
+    """Every limit is met with the build's margins: the CoP 3 mm inside the sole, 0.03 rad inside
+    the joint limits."""
+    assert (SMALL.cop_margin, SMALL.angle_margin) == (0.003, 0.03)
     for t in range(small.size):
         us = small.trajectory(t)[1]
         p, r = small.arrays["push"][t]
-        problem = Problem.build(robot, small.arrays["x0"][t], (p, r), SMALL.horizon)
+        problem = Problem.build(
+            robot,
+            small.arrays["x0"][t],
+            (p, r),
+            SMALL.horizon,
+            cop_margin=SMALL.cop_margin,
+            angle_margin=SMALL.angle_margin,
+        )
         xs_full = problem.rollout(us)
         v = problem.violation(xs_full, us)
         assert v["torque"] <= 1e-6 and v["foot"] <= 1e-6, v
@@ -67,6 +77,19 @@ def test_margins_tighten_the_problem(robot):
     assert tight.heel == pytest.approx(plain.heel + 0.003)
     with pytest.raises(ValueError, match="angle_margin"):
         Problem.build(robot, np.zeros(4), (0.0, 0.0), 20, angle_margin=2.0)
+
+
+@pytest.mark.slow
+def test_a_hard_push_keeps_the_margins(robot):
+    """The 50 N head-push optimum bends the hip to its limit; planned with margins it stays 0.03
+    rad short, and its CoP 3 mm inside the toe."""
+    res = rb.optimal_trajectory(
+        robot, np.zeros(4), (50.0, robot.head), cop_margin=0.003, angle_margin=0.03
+    )
+    assert res.feasible, res.message
+    assert res.xs[:, 1].min() >= robot.q_lower[1] + 0.03 - 1e-4
+    cop = [robot.cop(x, u, 50.0, robot.head) for x, u in zip(res.xs[:-1], res.us, strict=True)]
+    assert max(cop) <= robot.foot.toe - 0.003 + 1e-6
 
 
 @pytest.mark.slow

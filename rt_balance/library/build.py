@@ -75,6 +75,15 @@ class BuildSettings:
             last joint (the others zero).
         recovery_angles: Initial joint angles of the recovery trajectories [rad],
             nq values each, or two as for the velocities.
+        cop_margin: Margin the trajectories keep between the centre of pressure and
+            the sole's edges [m]; the run-time torque QP keeps 1 mm, so the
+            feedback has 2 mm of room to correct what the plan did not foresee.
+        angle_margin: Margin the trajectories keep from the joint-angle limits
+            [rad], which no torque limit protects at run time. Without these two,
+            trajectories for head pushes above 42 N ride the hip limit and the
+            toe, and the library controller following them on the 1 kHz plant
+            (true state) falls at 47 N; with them it holds 60 N forward and 38 N
+            backward (seed 0).
     """
 
     horizon: int = 300
@@ -93,6 +102,8 @@ class BuildSettings:
         (0.5, -3.0),
     )
     recovery_angles: tuple[tuple[float, ...], ...] = ()
+    cop_margin: float = 0.003
+    angle_margin: float = 0.03
 
     def key(self, robot: Robot) -> str:
         """Hash of these settings with the robot model and the file schema."""
@@ -175,8 +186,14 @@ class _Solver:
 
     def problem(self, p: float) -> Problem:
         if p not in self.problems:
+            s = self.settings
             self.problems[p] = Problem.build(
-                self.robot, self.x0, (p, self.r), self.settings.horizon
+                self.robot,
+                self.x0,
+                (p, self.r),
+                s.horizon,
+                cop_margin=s.cop_margin,
+                angle_margin=s.angle_margin,
             )
         return self.problems[p]
 
@@ -193,15 +210,22 @@ class _Solver:
         if p not in self.cache:
             solved = [q for q, res in self.cache.items() if res is not None]
             warm = self.cache[min(solved, key=lambda q: abs(q - p))] if solved else None
-            if warm is None:
-                res = self._optimal(self.robot, self.x0, (p, self.r), self.settings.horizon)
-            else:
-                res = self._optimal(
-                    self.robot, self.x0, (p, self.r), self.settings.horizon, warm_start=warm
-                )
+            res = self._solve(p, warm)
             self.solves += 1
             self.cache[p] = res if res.feasible else None
         return self.cache[p]
+
+    def _solve(self, p: float, warm: TrajectoryResult | None) -> TrajectoryResult:
+        s = self.settings
+        return self._optimal(
+            self.robot,
+            self.x0,
+            (p, self.r),
+            s.horizon,
+            warm_start=warm,
+            cop_margin=s.cop_margin,
+            angle_margin=s.angle_margin,
+        )
 
     def gap(self, law_p: float, push_p: float) -> float:
         """``|C'(push_p) - C(push_p)|`` using the optimal trajectory of law_p."""
