@@ -359,10 +359,8 @@ class Ekf:
         self.outliers = 0
         self.resets = 0
         self._rejected = np.zeros(self.nz, dtype=int)
-        self._repeats = np.zeros(self.nz, dtype=int)
-        self._repeating = False
+        self._screen = SensorScreen(self.nz, self.settings.stuck_after)
         self._rejecting = False
-        self._z_last = np.full(self.nz, np.nan)
         self._z_good = np.full(self.nz, np.nan)
         self._estimate = self._make_estimate(
             0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0, 0, False
@@ -416,18 +414,9 @@ class Ekf:
         return self._estimate
 
     def _usable(self, z: np.ndarray) -> np.ndarray:
-        """(nz,) components of ``z`` that are finite, below 1e6 and not stuck; tracks repeats."""
-        usable = np.abs(z) < _ABSURD
-        n = self.settings.stuck_after
-        if n:
-            same = z == self._z_last
-            if self._repeating or same.any():
-                self._repeats = np.where(same, self._repeats + 1, 0)
-                self._repeating = bool(self._repeats.any())
-                usable &= self._repeats < n - 1
-            self._z_last = z
+        """(nz,) components of ``z`` that are finite, below 1e6 and not stuck."""
         self._reinit_flag = False
-        return usable
+        return self._screen(z)
 
     def _predict(self, u: np.ndarray) -> str | None:
         """Eqs. (13), (15), (16) and the pseudo-measurement on ``r``; the failure reason or None."""
@@ -642,6 +631,40 @@ class Ekf:
             reinitialised=reinit,
             resets=self.resets,
         )
+
+
+class SensorScreen:
+    """The measurement components a filter may use this step: finite, below 1e6, not stuck.
+
+    A component repeating the exact same value on ``stuck_after`` consecutive
+    steps is taken for a stuck sensor and dropped until it changes (0: never).
+
+    Args:
+        nz: Number of measurement components. stuck_after: See above.
+    """
+
+    def __init__(self, nz: int, stuck_after: int) -> None:
+        self.nz, self.stuck_after = nz, stuck_after
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the values seen so far."""
+        self._repeats = np.zeros(self.nz, dtype=int)
+        self._repeating = False
+        self._z_last = np.full(self.nz, np.nan)
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        """(nz,) bool, the usable components of ``z``; tracks the repeats."""
+        usable = np.abs(z) < _ABSURD
+        n = self.stuck_after
+        if n:
+            same = z == self._z_last
+            if self._repeating or same.any():
+                self._repeats = np.where(same, self._repeats + 1, 0)
+                self._repeating = bool(self._repeats.any())
+                usable &= self._repeats < n - 1
+            self._z_last = z
+        return usable
 
 
 def step_arguments(

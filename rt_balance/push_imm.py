@@ -63,7 +63,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rt_balance.estimator import _ABSURD, Estimate, chi2_quantile, step_arguments
+from rt_balance.estimator import Estimate, SensorScreen, chi2_quantile, step_arguments
 from rt_balance.robot import Robot
 
 __all__ = ["PushImm", "PushImmSettings"]
@@ -195,8 +195,7 @@ class PushImm:
         self.resets = 0
         self.onsets = 0
         self._rejected = np.zeros(self.nz, dtype=int)
-        self._repeats = np.zeros(self.nz, dtype=int)
-        self._z_last = np.full(self.nz, np.nan)
+        self._screen = SensorScreen(self.nz, self.settings.stuck_after)
         self._q_good = np.zeros(self.nq)
         self._estimate = self._output(0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0, 0, False)
 
@@ -225,7 +224,7 @@ class PushImm:
 
         """
         u, z = step_arguments(u_prev, z, self.robot.nu, self.nz)
-        usable = self._usable(z)
+        usable = self._screen(z)
         zc = np.where(usable, z, 0.0)
         try:
             result = self._filter(u, zc, usable)
@@ -241,16 +240,6 @@ class PushImm:
         nis, e, used, gated = result
         self._estimate = self._output(nis, e, used, int(self.nz - usable.sum()), gated, reinit)
         return self._estimate
-
-    def _usable(self, z: np.ndarray) -> np.ndarray:
-        usable = np.abs(z) < _ABSURD
-        n = self.settings.stuck_after
-        if n:
-            same = z == self._z_last
-            self._repeats = np.where(same, self._repeats + 1, 0)
-            usable &= self._repeats < n - 1
-            self._z_last = z
-        return usable
 
     def _filter(
         self, u: np.ndarray, z: np.ndarray, usable: np.ndarray
