@@ -1,4 +1,5 @@
-"""Library figures: load time of the default library, lookup speed, and (--build) its build.
+"""Library figures: load time of the default library, lookup speed (the paper's nearest
+trajectory and the blend of the two around the push), and (--build) its build.
 
 Run: python benchmarks/bench_library.py            # load + lookup on the default library
      python benchmarks/bench_library.py --build    # also build it from an empty cache
@@ -9,6 +10,7 @@ import logging
 import os
 import tempfile
 import time
+from collections.abc import Callable
 
 import numpy as np
 from _timing import measure, table
@@ -47,13 +49,14 @@ def main(runs: int = 20000, build: bool = False) -> None:
     zero = rng.uniform(-4, 4, size=runs)
     counter = iter(range(10**9))
 
-    def pushed() -> None:
-        k = next(counter) % runs
-        library.lookup(states[k], pushes[k], 0.653)
+    def calls(lookup: Callable[..., object], p: np.ndarray) -> Callable[[], None]:
+        """One lookup per call, at the next random state and push of ``p`` [N] at the head."""
 
-    def near_zero() -> None:
-        k = next(counter) % runs
-        library.lookup(states[k], zero[k], 0.653)
+        def call() -> None:
+            k = next(counter) % runs
+            lookup(states[k], p[k], 0.653)
+
+        return call
 
     print("| what | figure | goal |")
     print("|---|---|---|")
@@ -61,8 +64,16 @@ def main(runs: int = 20000, build: bool = False) -> None:
         print(f"| {name} | {figure} | {goal} |")
     print()
     timings = [
-        ("lookup + closest state, pushed cells", measure(pushed, runs)),
-        ("lookup + closest state, zero-push cell", measure(near_zero, runs)),
+        ("lookup + closest state, pushed cells", measure(calls(library.lookup, pushes), runs)),
+        ("lookup + closest state, zero-push cell", measure(calls(library.lookup, zero), runs)),
+        (
+            "blended lookup + closest state, pushed cells",
+            measure(calls(library.lookup_blended, pushes), runs),
+        ),
+        (
+            "blended lookup + closest state, zero-push cell",
+            measure(calls(library.lookup_blended, zero), runs),
+        ),
     ]
     goals = {name: "<= 20 us" for name, _ in timings}
     print(table(timings, "us", goals))

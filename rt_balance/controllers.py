@@ -10,8 +10,9 @@ and keeps every signal of the step in :attr:`Controller.last` (a :class:`StepInf
 for the recording. The laws:
 
 * :class:`BalanceController` (the paper's section V): library lookup of the
-  trajectory for ``(p_hat, r_hat)`` and its closest knot ``x_bar`` under D' (or
-  the next knot along it, see the class), then
+  trajectory for ``(p_hat, r_hat)`` (by default the blend of the two around
+  ``p_hat``, or the paper's nearest one) and its closest knot ``x_bar`` under D'
+  (or the next knot along it, see the class), then
   ``u_des = u_bar - K_bar (x_hat - x_bar)`` (eq. 7).
 * :class:`LqrGainScheduling` (section VI's baseline): the LQR of the same
   criterion at the static equilibrium of the estimated push,
@@ -306,26 +307,46 @@ class _Base:
 class BalanceController(_Base):
     """The paper's controller: EKF, library lookup, eq. (7), torque QP.
 
-    Knot continuity (beyond the paper): while the lookup keeps the trajectory of
-    the last step, the next knot along it (last + 1) is kept as ``x_bar`` when its
-    D'-distance to ``x_hat`` is within ``continuity`` times that of the closest
-    knot (plus 1e-4). In a fast recovery the knot closest in angle lags behind
-    the motion (velocities weigh 0.1 in D'), its torque is an earlier phase's,
-    and the lag feeds on itself; following the trajectory in time keeps the
-    phase. Seen on the 42 N head push with the true state: the closest state
-    alone falls at 0.25 s, with continuity it recovers. ``continuity=None`` is
-    the paper's closest state at every step.
+    The law (``law``):
+
+    * ``"blend"`` (the default, beyond the paper): the library's two constant-push
+      trajectories of the row around ``p_hat`` blended knot by knot with weight
+      ``w = (p_hat - p_i) / (p_{i+1} - p_i)``
+      (:meth:`rt_balance.library.store.TrajectoryLibrary.lookup_blended`), then
+      eq. (7) on the blend's closest knot. The optimal trajectory moves smoothly
+      with the push; the blend follows it to first order between the library's
+      pushes, where the nearest trajectory is off by its whole distance (Fig. 17:
+      over the r = 0.353 m grid with the true state the mean excess over the
+      optimal cost falls from about +290 % to a few per cent).
+    * ``"nearest"``: the paper's V.A, the trajectory of the control region holding
+      ``(p_hat, r_hat)`` and its closest knot
+      (:meth:`rt_balance.library.store.TrajectoryLibrary.lookup`).
+
+    Knot continuity (beyond the paper, either law): while the lookup keeps the
+    trajectory (or the blended pair) of the last step, the next knot along it
+    (last + 1) is kept as ``x_bar`` when its D'-distance to ``x_hat`` is within
+    ``continuity`` times that of the closest knot (plus 1e-4). In a fast
+    recovery the knot closest in angle lags behind the motion (velocities weigh
+    0.1 in D'), its torque is an earlier phase's, and the lag feeds on itself;
+    following the trajectory in time keeps the phase. Seen on the 42 N head push
+    with the true state: the closest state alone falls at 0.25 s, with
+    continuity it recovers. ``continuity=None`` is the paper's closest state at
+    every step.
 
     Args:
         robot: The model. library: A :class:`rt_balance.library.store.TrajectoryLibrary`
-            (``lookup(x_hat, p_hat, r_hat)`` returning ``traj, knot, x_bar, u_bar,
-            K_bar``, and ``trajectory(i)`` returning its knots ``xs, us, K``).
+            (``lookup`` / ``lookup_blended(x_hat, p_hat, r_hat)`` returning a
+            :class:`rt_balance.library.store.Lookup`, and ``blended_knot(pair,
+            weight, knot)`` returning ``knot, x, u, K``).
         use_truth: Use the true state and push instead of the EKF's.
+        law: ``"blend"`` or ``"nearest"`` (see above).
         continuity: Factor of the knot-continuity rule, or None.
         estimator, qp: As for every controller (see :class:`_Base`).
     """
 
     name = "library"
+    LAWS = ("blend", "nearest")
+    """The laws ``law`` may name."""
 
     def __init__(
         self,
@@ -333,36 +354,42 @@ class BalanceController(_Base):
         library: Any,
         *,
         use_truth: bool = False,
+        law: str = "blend",
         continuity: float | None = 4.0,
         estimator: Any | None = None,
         qp: TorqueQP | None = None,
     ) -> None:
         if continuity is not None and not continuity >= 1.0:
             raise ValueError(f"continuity must be at least 1 (or None), not {continuity}.")
+        if law not in self.LAWS:
+            raise ValueError(f"law must be one of {', '.join(self.LAWS)}, not {law!r}.")
         self.library = library
+        self.law = law
+        self._lookup = library.lookup_blended if law == "blend" else library.lookup
         self.continuity = continuity
         nq = robot.nq
         self._weights = [STATE_WEIGHTS_ANGLE] * nq + [STATE_WEIGHTS_VELOCITY] * (robot.nx - nq)
         super().__init__(robot, use_truth=use_truth, estimator=estimator, qp=qp)
 
     def _reset_law(self) -> None:
-        self._last = (-1, -1)
+        self._last: tuple[tuple[int, int], int] = ((-1, -1), -1)
 
     def _law(
         self, x_hat: np.ndarray, p_hat: float, r_hat: float, truth: Truth | None
     ) -> tuple[np.ndarray, int, int, np.ndarray, np.ndarray]:
-        look = self.library.lookup(x_hat, p_hat, r_hat)
-        traj, knot = int(look.traj), int(look.knot)
+        look = self._lookup(x_hat, p_hat, r_hat)
+        traj, knot, pair = int(look.traj), int(look.knot), look.pair
         x_bar, u_bar, K_bar = look.x_bar, look.u_bar, look.K_bar
-        if self.continuity is not None and traj == self._last[0]:
-            xs, us, gains = self.library.trajectory(traj)
-            nxt = min(self._last[1] + 1, len(us) - 1)
+        if self.continuity is not None and pair == self._last[0]:
+            nxt, x_next, u_next, K_next = self.library.blended_knot(
+                pair, look.weight, self._last[1] + 1
+            )
             x = x_hat.tolist()
-            d_next = _weighted_distance(self._weights, xs[nxt].tolist(), x)
+            d_next = _weighted_distance(self._weights, x_next.tolist(), x)
             d_closest = _weighted_distance(self._weights, x_bar.tolist(), x)
             if d_next <= self.continuity * d_closest + 1e-4:
-                knot, x_bar, u_bar, K_bar = nxt, xs[nxt], us[nxt], gains[nxt]
-        self._last = (traj, knot)
+                knot, x_bar, u_bar, K_bar = nxt, x_next, u_next, K_next
+        self._last = (pair, knot)
         u_des = u_bar - K_bar @ (x_hat - x_bar)
         return u_des, traj, knot, x_bar, u_bar
 

@@ -59,7 +59,9 @@ def within_limits(u, x, p, r):
 
 @pytest.mark.parametrize("continuity", [None, 4.0])
 def test_library_controller_applies_eq_7_through_the_qp(small_library, continuity):
-    ctrl = BalanceController(ROBOT, small_library, use_truth=True, continuity=continuity)
+    ctrl = BalanceController(
+        ROBOT, small_library, use_truth=True, law="nearest", continuity=continuity
+    )
     assert isinstance(ctrl, Controller)
     sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
     z = sim.reset()
@@ -92,6 +94,43 @@ def test_library_controller_applies_eq_7_through_the_qp(small_library, continuit
     assert info.traj == 2  # the 20 N trajectory's region holds 15 N
     assert sim.fallen is None
     assert (followed > 0) is (continuity is not None)
+
+
+@pytest.mark.parametrize("continuity", [None, 4.0])
+def test_blend_law_applies_eq_7_on_the_blend_of_the_two_pushes_around(small_library, continuity):
+    """15 N lies between the 0 and 20 N trajectories: the law is 1/4 of one and 3/4 of the
+    other, and the robot runs along the blend in time (knot k at step k), where the 20 N
+    trajectory alone runs ahead of it."""
+    ctrl = BalanceController(ROBOT, small_library, use_truth=True, continuity=continuity)
+    assert ctrl.law == "blend"
+    sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
+    z = sim.reset()
+    (x1, u1, K1), (x2, u2, K2) = small_library.trajectory(1), small_library.trajectory(2)
+    for k in range(60):
+        truth = sim.truth
+        u = ctrl.step(z, truth)
+        info = ctrl.last
+        look = small_library.lookup_blended(truth.x, truth.p, truth.r)
+        assert look.pair == (1, 2) and look.weight == pytest.approx(0.75)
+        assert info.traj == look.traj == 2
+        assert info.knot == look.knot == k
+        x_bar, u_bar, K_bar = (0.25 * a[k] + 0.75 * b[k] for a, b in ((x1, x2), (u1, u2), (K1, K2)))
+        assert np.allclose(info.x_bar, x_bar) and np.allclose(info.u_bar, u_bar)
+        assert np.allclose(info.u_des, u_bar - K_bar @ (truth.x - x_bar))
+        assert within_limits(u, truth.x, truth.p, truth.r)
+        z = sim.apply(u)
+    assert sim.fallen is None
+    # The paper's law takes the 20 N trajectory alone: another torque from the first step.
+    nearest = BalanceController(ROBOT, small_library, use_truth=True, law="nearest")
+    sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
+    nearest.step(sim.reset(), sim.truth)
+    assert np.allclose(nearest.last.u_des, u2[0])
+    assert not np.allclose(nearest.last.u_des, 0.25 * u1[0] + 0.75 * u2[0], atol=0.1)
+
+
+def test_an_unknown_law_is_refused(small_library):
+    with pytest.raises(ValueError, match="law must be one of blend, nearest"):
+        BalanceController(ROBOT, small_library, law="closest")
 
 
 def test_library_controller_with_the_ekf_keeps_a_small_push(small_library):
@@ -248,3 +287,68 @@ def test_library_controller_holds_constant_head_pushes_to_55_n(default_library, 
     sim = SimulatedRobot(ROBOT, PushProfile.constant(push, HEAD), seed=0)
     summary = run(sim, BalanceController(ROBOT, default_library), 500, robot=ROBOT)
     assert summary.balanced, f"{push} N: fell at {summary.fell_at} s, {summary.reason}"
+
+
+FIG17_R = 0.353
+"""Fig. 17's push location on the torso [m]."""
+
+
+def fig17_excess(library, pushes):
+    """Excess total cost over the optimal controller's, per law, for constant torso pushes.
+
+    The true state, 3 s (the optimal controller's 300-knot horizon) from standing,
+    costs as in the report (eq. 1 plus the terminal LQR value).
+    """
+    from rt_balance.experiments import simulate
+
+    excess: dict[str, list[float]] = {"blend": [], "nearest": []}
+    for p in pushes:
+        push = PushProfile.constant(p, FIG17_R)
+        best = simulate(ROBOT, OptimalController(ROBOT, horizon=300), push, 3.0, seed=0).cost
+        assert math.isfinite(best), f"the optimal controller fell at {p} N"
+        for law, values in excess.items():
+            ctrl = BalanceController(ROBOT, library, use_truth=True, law=law)
+            values.append(simulate(ROBOT, ctrl, push, 3.0, seed=0).cost / best - 1.0)
+    return {law: np.array(values) for law, values in excess.items()}
+
+
+def test_blend_law_costs_near_the_optimal_between_library_pushes(default_library):
+    """The Fig. 17 push worst for the blend, 39.3 N between the library's 30 and 46.25: the
+    blend within 15 % of the optimal cost (+12 % here), the nearest trajectory (+58 %)
+    worse by 10 points. (The whole grid: the slow test below.)"""
+    excess = fig17_excess(default_library, (59.0 * 4 / 6,))
+    assert np.all(excess["blend"] < 0.15), excess
+    assert np.all(excess["nearest"] > excess["blend"] + 0.10), excess
+
+
+@pytest.mark.slow
+def test_blend_law_meets_the_fig17_goals_with_the_true_state(default_library):
+    """Issue 7's goals over the Fig. 17 grid at 0.353 m (six pushes a direction up to 59 N
+    forward and 40 N back, about 0.97 of the recoverable limits), where the optimal
+    controller stands: mean excess within 5 %, worst within 20 %."""
+    forward = [59.0 * (i + 1) / 6 for i in range(5)]  # the optimal controller falls at 59 N
+    backward = [-40.0 * (i + 1) / 6 for i in range(6)]
+    excess = fig17_excess(default_library, forward + backward)
+    assert excess["blend"].mean() <= 0.05 and excess["blend"].max() <= 0.20, excess
+    assert excess["nearest"].mean() > 1.0, excess
+
+
+TRUTH_CHECKS = {
+    "42 N constant at the head, 5 s": (PushProfile.constant(42.0, HEAD), 500),
+    "50 N for 0.5 s at the head": (PushProfile.pulse(50.0, HEAD, 0.5), 500),
+    "15/45/25 N sequence at the head": (
+        PushProfile.sequence((15.0, 45.0, 25.0), HEAD, hold=2.0),
+        800,
+    ),
+    "60 N constant at the head": (PushProfile.constant(60.0, HEAD), 500),
+    "-38 N constant at the head": (PushProfile.constant(-38.0, HEAD), 500),
+}
+
+
+@pytest.mark.parametrize("name", TRUTH_CHECKS)
+def test_blend_law_with_the_true_state_holds_the_papers_pushes(default_library, name):
+    push, steps = TRUTH_CHECKS[name]
+    sim = SimulatedRobot(ROBOT, push, seed=0)
+    ctrl = BalanceController(ROBOT, default_library, use_truth=True)
+    summary = run(sim, ctrl, steps, robot=ROBOT)
+    assert summary.balanced, f"{name}: fell at {summary.fell_at} s, {summary.reason}"

@@ -78,6 +78,148 @@ def test_lookup_matches_brute_force(robot):
         np.testing.assert_array_equal(got.K_bar, K[k])
 
 
+def unchecked(lib):
+    """The same library without a robot: every neighbouring pair is blended."""
+    return TrajectoryLibrary(dict(lib.arrays), lib.settings, lib.model_hash)
+
+
+def brute_force_blend(lib, x, p, r):
+    """D'-distance, x_bar, u_bar, K_bar of the closest knot of the blend, or of the cell's
+    impulse trajectories, by brute force over whole trajectories."""
+    a = lib.arrays
+    reg, push = a["region"], a["push"]
+    rows = np.unique(reg[:, 2:].ravel())
+    r_c = np.clip(r, rows[0], rows[-1] - 1e-9)
+    row = (reg[:, 2] <= r_c) & (r_c < reg[:, 3])
+    constant = np.flatnonzero(row & (a["kind"] == 0))
+    ps = push[constant, 0]
+    order = np.argsort(ps)
+    ps, constant = ps[order], constant[order]
+    s = int(np.clip(np.searchsorted(ps, p, side="right") - 1, 0, len(ps) - 2))
+    w = float(np.clip((p - ps[s]) / (ps[s + 1] - ps[s]), 0.0, 1.0))
+    (xi, ui, Ki), (xj, uj, Kj) = lib.trajectory(constant[s]), lib.trajectory(constant[s + 1])
+    xb, ub, Kb = (1 - w) * xi + w * xj, (1 - w) * ui + w * uj, (1 - w) * Ki + w * Kj
+    d = ((xb - x) ** 2 * D_PRIME).sum(1)
+    best = (d.min(), xb[d.argmin()], ub[d.argmin()], Kb[d.argmin()])
+    p_c = np.clip(p, reg[row, 0].min(), reg[row, 1].max() - 1e-9)
+    for t in np.flatnonzero(row & (a["kind"] != 0)):
+        if reg[t, 0] <= p_c < reg[t, 1]:
+            xs, us, K = lib.trajectory(t)
+            d = ((xs - x) ** 2 * D_PRIME).sum(1)
+            if d.min() < best[0]:
+                best = (d.min(), xs[d.argmin()], us[d.argmin()], K[d.argmin()])
+    return best
+
+
+def test_blended_lookup_matches_brute_force(robot):
+    lib = unchecked(synthetic(robot))
+    rng = np.random.default_rng(2)
+    for _ in range(300):
+        x = rng.normal(size=4) * [0.1, 0.3, 1.0, 2.0]
+        p, r = rng.uniform(-100, 100), rng.uniform(-0.1, 0.7)
+        got = lib.lookup_blended(x, p, r)
+        d, x_bar, u_bar, K_bar = brute_force_blend(lib, x, p, r)
+        assert D_PRIME @ (got.x_bar - x) ** 2 == pytest.approx(d, rel=1e-9, abs=1e-12)
+        np.testing.assert_allclose(got.x_bar, x_bar, atol=1e-12)
+        np.testing.assert_allclose(got.u_bar, u_bar, atol=1e-12)
+        np.testing.assert_allclose(got.K_bar, K_bar, atol=1e-12)
+        i, j = got.pair
+        assert got.traj == (j if got.weight > 0.5 else i)
+        knot, x_k, _, K_k = lib.blended_knot(got.pair, got.weight, got.knot)
+        assert knot == got.knot
+        np.testing.assert_allclose(x_k, got.x_bar, atol=1e-12)
+        np.testing.assert_allclose(K_k, got.K_bar, atol=1e-12)
+
+
+def test_blend_at_a_library_push_is_that_trajectory(robot):
+    lib = unchecked(synthetic(robot))
+    x = np.array([0.01, 0.1, -0.2, 0.3])
+    t = 12  # p = 23.5 N on the middle row
+    p, r = lib.arrays["push"][t]
+    got = lib.lookup_blended(x, p, r)
+    assert got.pair == (t, t) and got.weight == 0.0 and got.traj == t
+    plain = lib.lookup(x, p, r)
+    assert got.knot == plain.knot
+    np.testing.assert_array_equal(got.u_bar, plain.u_bar)
+
+
+def test_blended_knot_clips_each_trajectory_to_its_end(robot):
+    rng = np.random.default_rng(3)
+    trajs = [
+        (rng.normal(size=(n + 1, 4)), rng.normal(size=(n, 2)), rng.normal(size=(n, 2, 4)))
+        for n in (40, 60)
+    ]
+    lib = TrajectoryLibrary.from_arrays(
+        robot,
+        dict(
+            TrajectoryLibrary.from_trajectories(
+                robot, trajs, [(0.0, 0.3), (10.0, 0.3)], [(-5, 5, 0, 0.6), (5, 15, 0, 0.6)]
+            ).arrays
+        ),
+    )
+    knot, x, u, _ = lib.blended_knot((0, 1), 0.25, 50)
+    assert knot == 50
+    np.testing.assert_allclose(x, 0.75 * trajs[0][0][39] + 0.25 * trajs[1][0][50])
+    np.testing.assert_allclose(u, 0.75 * trajs[0][1][39] + 0.25 * trajs[1][1][50])
+    assert lib.blended_knot((0, 1), 0.25, 500)[0] == 59
+
+
+def rollouts(robot, pushes, starts, knots=150):
+    """Closed-loop LQR rollouts at each push from each start state."""
+    from rt_balance.cost import Cost, lqr
+
+    trajs = []
+    for p, x0 in zip(pushes, starts, strict=True):
+        law = lqr(robot, robot.equilibrium(p, robot.head), Cost.paper(robot))
+        xs, us = [np.asarray(x0, dtype=float)], []
+        for _ in range(knots):
+            us.append(law.eq.u - law.K @ (xs[-1] - law.eq.x))
+            xs.append(robot.step(xs[-1], us[-1], p, robot.head))
+        trajs.append((np.array(xs), np.array(us), np.tile(law.K, (knots, 1, 1))))
+    edges = np.concatenate(([-100.0], 0.5 * (pushes[1:] + pushes[:-1]), [100.0]))
+    regions = [(edges[i], edges[i + 1], 0.0, robot.head) for i in range(len(pushes))]
+    return TrajectoryLibrary.from_trajectories(
+        robot, trajs, [(p, robot.head) for p in pushes], regions
+    )
+
+
+def test_a_blend_that_is_no_trajectory_of_the_robot_is_switched(robot):
+    """Rollouts from rest blend; one from a 1.5 rad hip bend is too far from its neighbours."""
+    pushes = np.array([0.0, 10.0, 20.0])
+    rest, bent = np.zeros(4), np.array([0.3, -1.5, 0.0, 0.0])
+    smooth = rollouts(robot, pushes, [rest, rest, rest])
+    assert all(seg.split is None for seg in smooth._rows[0][1])
+    jump = rollouts(robot, pushes, [rest, bent, rest])
+    assert [seg.split for seg in jump._rows[0][1]] == [5.0, 15.0]
+    x = jump.trajectory(1)[0][3]
+    for p, t in ((4.0, 0), (6.0, 1), (14.0, 1), (16.0, 2)):
+        got = jump.lookup_blended(x, p, robot.head)
+        assert got.pair == (t, t) and got.weight == 0.0
+        plain = jump.lookup(x, p, robot.head)
+        assert (got.traj, got.knot) == (plain.traj, plain.knot)
+    got = smooth.lookup_blended(x, 4.0, robot.head)
+    assert got.pair == (0, 1) and got.weight == pytest.approx(0.4)
+
+
+def test_default_library_blends_but_where_the_hip_bend_appears(robot):
+    """Two pairs of the shipped library are split: 46.25/55 N at 0.353 m, 40/46.25 N at the head."""
+    library = TrajectoryLibrary.default(robot)
+    push = library.arrays["push"]
+    split = {
+        (float(push[seg.pair[0], 0]), float(push[seg.pair[1], 0]), float(push[seg.pair[0], 1]))
+        for _, segments in library._rows
+        for seg in segments
+        if seg.split is not None
+    }
+    assert split == {(46.25, 55.0, 0.353), (40.0, 46.25, 0.653)}
+    x = np.zeros(4)
+    got = library.lookup_blended(x, 39.33, 0.353)
+    assert push[list(got.pair), 0].tolist() == [30.0, 46.25]
+    assert got.weight == pytest.approx((39.33 - 30.0) / 16.25)
+    assert push[library.lookup_blended(x, 51.0, 0.353).traj, 0] == 46.25
+    assert push[library.lookup_blended(x, 51.5, 0.353).traj, 0] == 55.0
+
+
 def test_regions_choose_the_trajectory(robot):
     lib = synthetic(robot)
     assert set(lib.trajectory_for(0.0, 0.3)) == {10, 21, 22, 23}
@@ -168,14 +310,16 @@ def test_rejects_inconsistent_arrays(robot):
         TrajectoryLibrary.from_arrays(robot, arrays)
 
 
-def test_lookup_is_fast(robot):
+@pytest.mark.parametrize("blended", [False, True])
+def test_lookup_is_fast(robot, blended):
     """A guard (the figure is in benchmarks/bench_library.py): 20 us goal, 5x headroom."""
-    lib = synthetic(robot, n_knots=300)
+    lib = unchecked(synthetic(robot, n_knots=300))
+    lookup = lib.lookup_blended if blended else lib.lookup
     x = np.array([0.01, 0.1, -0.2, 0.3])
     times = []
     for _ in range(2000):
         t0 = time.perf_counter()
-        lib.lookup(x, 12.0, 0.4)
+        lookup(x, 12.0, 0.4)
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 100e-6
 

@@ -14,6 +14,31 @@ Lookup (paper V.A), for an estimate ``(x_hat, p_hat, r_hat)``:
    distance over the cell's knots, which are stored contiguously per cell;
 3. that knot's ``x_bar``, ``u_bar``, ``K_bar`` for eq. (7).
 
+:meth:`TrajectoryLibrary.lookup_blended` (beyond the paper) reads the law the
+library holds *between* its pushes. Within the row of the region table holding
+``r_hat``, the constant-push trajectories ordered by their push ``p_0 < p_1 <
+...`` all start from rest, so knot ``k`` of each is the state ``k T`` after the
+push began. For ``p_i <= p_hat < p_{i+1}`` the law is the blend, knot by knot,
+
+    x_bar(k) = (1 - w) x_i(k) + w x_{i+1}(k),   w = (p_hat - p_i) / (p_{i+1} - p_i)
+
+and likewise ``u_bar(k)`` and ``K_bar(k)`` (``w`` clipped to [0, 1] beyond the
+row's first and last push), then the closest knot of the blend under D'. It is a
+first-order model of how the optimal trajectory moves with the push, where the
+nearest trajectory alone is a zeroth-order one: at a push between two of the
+library's its state and torque are off by the whole distance to the nearer one,
+and so is the cost (Fig. 17). The blend is a trajectory of the robot to second
+order in the distance between the two; a pair whose half-way blend is not one
+(its one-step residual under eq. (2) at the mid push exceeds
+:data:`BLEND_DEFECT_LIMIT`) lies too far apart for a linear model of the
+family, and is not blended: its law switches at the region edge between the
+two, as in :meth:`lookup`. The cell's trajectories of other kinds
+(instantaneous pushes, recovery) are searched as in :meth:`lookup` beside the
+blend. The blend's D'-distance is one matrix-vector product per step: for ``a =
+x_i(k)``, ``d = x_{i+1}(k) - x_i(k)`` (scaled by sqrt D') and the scaled
+estimate ``y``, ``|a + w d - y|^2 - |y|^2 = |a|^2 + 2 w a.d + w^2 |d|^2 - 2 a.y
+- 2 w d.y``, whose knot-only terms are tabulated at load time.
+
 :meth:`TrajectoryLibrary.nearest` ranks trajectories by the paper's IV.B distance
 ``(x0, p, r)^T D (x0, p, r)`` with weights angles 1, velocities 0.1, p 10, r 1000:
 the builder uses it to pick the warm start of a new optimisation.
@@ -29,6 +54,7 @@ from __future__ import annotations
 
 import bisect
 import hashlib
+import itertools
 import json
 import logging
 import os
@@ -92,6 +118,46 @@ PUSH_WEIGHTS = (10.0, 1000.0)
 """The paper's IV.B weights of p and r in the distance D."""
 
 
+BLEND_DEFECT_LIMIT = 0.01
+"""Largest one-step residual (D'-norm: 0.01 rad, or 0.03 rad/s, in 10 ms) of a blend
+that :meth:`TrajectoryLibrary.lookup_blended` blends. In the default library the
+blends of neighbouring pushes stay below 0.0065 but two, 0.029 (40 to 46.25 N at
+the head) and 0.033 (46.25 to 55 N at 0.353 m), where a hip bend of 1.7-2 rad
+appears between the two; blending the latter costs 40 % above the optimum at
+49.2 N (Fig. 17, true state), switching 8 %."""
+
+DEFECT_KNOTS = 16
+"""How many knots of a pair :meth:`TrajectoryLibrary._blend_defect` checks at load
+time: those where the two trajectories lie furthest apart, where the residual peaks
+(over every knot the default library's figures differ by at most 0.001)."""
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """Two neighbouring constant-push trajectories of a row, ready for blending.
+
+    Attributes:
+        pair: Trajectories ``(i, j)``, ``p_i < p_j`` (``(i, i)`` alone in its row).
+        knots_a, knots_b: (n,) global knot indices of time steps ``0 .. n - 1`` on
+            i and j (each clipped to its last knot); n covers both searched ranges.
+        table: (n, 3 + 2 nx) ``[|a|^2, 2 a.d, |d|^2, -2 a, -2 d]`` of the knots
+            scaled by sqrt D', ``a = x_i``, ``d = x_j - x_i``: the D'-distance less
+            ``|y|^2`` of the blend with weight w to a scaled state y is
+            ``table @ (1, w, w^2, y, w y)``.
+        start, delta: (n, nx + nu + nu nx) knot ``k`` of i, ``(x, u, K.ravel())``, and
+            j's less i's: the blend with weight w is ``start[k] + w delta[k]``.
+        split: None to blend; else the push [N] where the law switches from i to j.
+    """
+
+    pair: tuple[int, int]
+    knots_a: np.ndarray
+    knots_b: np.ndarray
+    table: np.ndarray
+    start: np.ndarray
+    delta: np.ndarray
+    split: float | None
+
+
 class LibraryFileError(ValueError):
     """A library file that cannot be used, with the reason in one sentence."""
 
@@ -101,9 +167,13 @@ class Lookup:
     """The result of one lookup: the closest library state and its control law.
 
     Attributes:
-        traj: Index of the trajectory chosen. knot: Index of the knot on it.
+        traj: Index of the trajectory chosen (of a blend: the one weighted more).
+        knot: Index of the knot on it (time since the push began, in steps).
         x_bar: (nx,) closest state. u_bar: (nu,) its control [N m].
         K_bar: (nu, nx) its gain: ``u = u_bar - K_bar (x - x_bar)`` (eq. 7).
+        pair: The two trajectories ``(i, j)`` blended, ``(traj, traj)`` for one.
+        weight: Weight ``w`` of ``pair[1]``: the law is ``(1 - w)`` times that of
+            ``pair[0]`` plus ``w`` times that of ``pair[1]`` at ``knot``.
     """
 
     traj: int
@@ -111,6 +181,8 @@ class Lookup:
     x_bar: np.ndarray
     u_bar: np.ndarray
     K_bar: np.ndarray
+    pair: tuple[int, int]
+    weight: float
 
 
 def cache_dir() -> Path:
@@ -158,9 +230,20 @@ class TrajectoryLibrary:
         arrays: The arrays of :data:`ARRAYS` (read-only).
         settings: The build settings (JSON-serialisable).
         model_hash: Hash of the robot model the library was built for.
+
+    Args:
+        arrays, settings, model_hash: As the attributes.
+        robot: The model, for the check of each blend of :meth:`lookup_blended`
+            against its dynamics (without one, every neighbouring pair is blended).
     """
 
-    def __init__(self, arrays: dict[str, np.ndarray], settings: dict, model_hash: str) -> None:
+    def __init__(
+        self,
+        arrays: dict[str, np.ndarray],
+        settings: dict,
+        model_hash: str,
+        robot: Robot | None = None,
+    ) -> None:
         missing = [name for name in ARRAYS if name not in arrays]
         if missing:
             raise LibraryFileError(f"library arrays are missing {', '.join(missing)}.")
@@ -170,7 +253,7 @@ class TrajectoryLibrary:
         self.settings = dict(settings)
         self.model_hash = model_hash
         self._check_shapes()
-        self._index_cells()
+        self._index_cells(robot)
 
     # ---------------------------------------------------------------- building
 
@@ -179,7 +262,7 @@ class TrajectoryLibrary:
         cls, robot: Robot, arrays: dict[str, np.ndarray], settings: dict | None = None
     ) -> TrajectoryLibrary:
         """A library of the given arrays for ``robot``."""
-        return cls(arrays, settings or {}, robot.model_hash)
+        return cls(arrays, settings or {}, robot.model_hash, robot)
 
     @classmethod
     def from_trajectories(
@@ -216,7 +299,7 @@ class TrajectoryLibrary:
             "region": np.asarray(regions, dtype=float).reshape(m, 4),
             "cost": np.full(m, np.nan) if costs is None else np.asarray(costs, dtype=float),
         }
-        return cls(arrays, settings or {}, robot.model_hash)
+        return cls(arrays, settings or {}, robot.model_hash, robot)
 
     def _check_shapes(self) -> None:
         a = self.arrays
@@ -247,7 +330,7 @@ class TrajectoryLibrary:
                 raise LibraryFileError(f"library array '{name}' holds non-finite values.")
         self.nx, self.nu = nx, nu
 
-    def _index_cells(self) -> None:
+    def _index_cells(self, robot: Robot | None) -> None:
         """Cut push space into cells of the region table; store each cell's knots contiguously."""
         region = self.arrays["region"]
         self._r_edges = np.unique(region[:, 2:].ravel())
@@ -285,6 +368,133 @@ class TrajectoryLibrary:
         self._r_edges_list = self._r_edges.tolist()
         self._sqrt_w = sqrt_w
         self._knot_traj = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+        self._index_blends(r_mid, robot)
+
+    def _index_blends(self, r_mid: np.ndarray, robot: Robot | None) -> None:
+        """Tables of :meth:`lookup_blended`: rows' pushes and pairs, cells' other knots.
+
+        A row's constant-push trajectories are ordered by push (one per push value);
+        each neighbouring pair ``(i, j)`` is a :class:`_Segment` (the single
+        trajectory ``(i, i)`` in a row of one). With a robot, a pair whose blend
+        is not a trajectory of the model (:meth:`_blend_defect` above
+        :data:`BLEND_DEFECT_LIMIT`) is not blended but split at the region edge
+        between the two, as :meth:`lookup` does.
+        """
+        a = self.arrays
+        region, kind, offsets, push = a["region"], a["kind"], a["offsets"], a["push"]
+        constant = kind == KINDS.index("constant")
+        sqrt_w = self._sqrt_w
+        self._rows: list[tuple[list[float], list[_Segment]]] = []
+        self._segments: dict[tuple[int, int], _Segment] = {}
+        self._others: list[list[tuple[np.ndarray, np.ndarray]]] = []
+        for row, r in enumerate(r_mid):
+            in_row = (region[:, 2] <= r) & (r <= region[:, 3])
+            members = np.flatnonzero(in_row & constant)
+            if members.size == 0:
+                members = np.flatnonzero(in_row)[:1]
+            by_push: dict[float, int] = {}
+            for t in members[np.argsort(push[members, 0], kind="stable")]:
+                by_push.setdefault(float(push[t, 0]), int(t))
+            trajs = list(by_push.values())
+            segments = []
+            for i, j in list(itertools.pairwise(trajs)) or [(trajs[0], trajs[0])]:
+                n = max(len(self._search_knots(i)), len(self._search_knots(j)))
+                steps = np.arange(n)
+                knots_a = offsets[i] + np.minimum(steps, offsets[i + 1] - offsets[i] - 1)
+                knots_b = offsets[j] + np.minimum(steps, offsets[j + 1] - offsets[j] - 1)
+                xa = a["xs"][knots_a] * sqrt_w
+                d = a["xs"][knots_b] * sqrt_w - xa
+                table = np.column_stack(
+                    (
+                        (xa * xa).sum(axis=1),
+                        2.0 * (xa * d).sum(axis=1),
+                        (d * d).sum(axis=1),
+                        -2.0 * xa,
+                        -2.0 * d,
+                    )
+                )
+                start = self._knot_rows(knots_a)
+                split = None
+                if i != j and robot is not None:
+                    defect = self._blend_defect(robot, knots_a, knots_b, table[:, 2], i, j)
+                    if defect > BLEND_DEFECT_LIMIT:
+                        edge = float(region[i, 1])
+                        lo, hi = float(push[i, 0]), float(push[j, 0])
+                        split = edge if lo <= edge <= hi else 0.5 * (lo + hi)
+                        log.debug(
+                            "pushes %.2f and %.2f N at r = %.3f m: blend defect %.3g, "
+                            "switched at %.2f N",
+                            lo,
+                            hi,
+                            push[i, 1],
+                            defect,
+                            split,
+                        )
+                segment = _Segment(
+                    (i, j),
+                    knots_a,
+                    knots_b,
+                    table,
+                    start,
+                    self._knot_rows(knots_b) - start,
+                    split,
+                )
+                segments.append(segment)
+                self._segments[(i, j)] = segment
+            self._rows.append((list(by_push), segments))
+            cells = []
+            for knots, _ in self._cells[row]:
+                other = knots[~constant[self._knot_traj[knots]]]
+                xo = a["xs"][other] * sqrt_w
+                cells.append((other, np.column_stack(((xo * xo).sum(axis=1), -2.0 * xo))))
+            self._others.append(cells)
+
+    def _knot_rows(self, knots: np.ndarray) -> np.ndarray:
+        """(n, nx + nu + nu nx) the knots' ``(x, u, K.ravel())`` side by side."""
+        a = self.arrays
+        return np.column_stack(
+            (a["xs"][knots], a["us"][knots], a["K"][knots].reshape(len(knots), -1))
+        )
+
+    def _blend_defect(
+        self,
+        robot: Robot,
+        knots_a: np.ndarray,
+        knots_b: np.ndarray,
+        apart: np.ndarray,
+        i: int,
+        j: int,
+    ) -> float:
+        """How far the half-way blend of trajectories i and j is from a trajectory of the model.
+
+        The largest one-step residual ``|x_b(k+1) - f(x_b(k), u_b(k), p_m, r_m)|``
+        under D' (eq. 2) of the blend ``x_b = (x_i + x_j) / 2``, ``u_b = (u_i +
+        u_j) / 2`` at the mid push ``(p_m, r_m)``, over the :data:`DEFECT_KNOTS`
+        knots where the two lie furthest apart. Were f linear the blend would be
+        a trajectory exactly; the residual is f's curvature times the squared
+        distance between the two (a deep hip bend on one and not the other makes
+        it large).
+
+        Args:
+            robot: The model. knots_a, knots_b: (n,) the pair's knots at each time step.
+            apart: (n,) squared D'-distance between the two at each time step.
+            i, j: The trajectories.
+
+        Returns:
+            The residual [D'-norm of a state: rad, with velocities scaled by sqrt 0.1].
+        """
+        a = self.arrays
+        xs, us = a["xs"], a["us"]
+        p_m, r_m = 0.5 * (a["push"][i] + a["push"][j])
+        steps = len(knots_a) - 1
+        worst = 0.0
+        for k in np.argsort(apart[:steps])[-DEFECT_KNOTS:]:
+            ka, kb = int(knots_a[k]), int(knots_b[k])
+            x = 0.5 * (xs[ka] + xs[kb])
+            x_next = 0.5 * (xs[knots_a[k + 1]] + xs[knots_b[k + 1]])
+            step = robot.step(x, 0.5 * (us[ka] + us[kb]), float(p_m), float(r_m))
+            worst = max(worst, float(np.sqrt((((x_next - step) * self._sqrt_w) ** 2).sum())))
+        return worst
 
     def _search_knots(self, t: int) -> np.ndarray:
         """Knots of trajectory t worth searching: its settled tail collapses to one knot.
@@ -334,7 +544,94 @@ class TrajectoryLibrary:
         i = int(knots[dist.argmin()])
         traj = int(self._knot_traj[i])
         a = self.arrays
-        return Lookup(traj, i - int(a["offsets"][traj]), a["xs"][i], a["us"][i], a["K"][i])
+        knot = i - int(a["offsets"][traj])
+        return Lookup(traj, knot, a["xs"][i], a["us"][i], a["K"][i], (traj, traj), 0.0)
+
+    def lookup_blended(self, x_hat: np.ndarray, p_hat: float, r_hat: float) -> Lookup:
+        """The law blended between the row's two pushes around ``p_hat`` (see the module).
+
+        The row of the region table holding ``r_hat`` (the nearest beyond it), the
+        constant-push pair ``p_i <= p_hat < p_{i+1}`` and ``w`` (0 or 1 on a pair
+        split at its region edge, see :meth:`_index_blends`); then the knot of the
+        blend closest to ``x_hat`` under D', or a knot of the cell's other kinds of
+        trajectory when one is closer.
+
+        Args:
+            x_hat: (nx,) state estimate. p_hat: push estimate [N]. r_hat: its location [m].
+
+        Returns:
+            The blended ``x_bar``, ``u_bar``, ``K_bar`` at the knot (eq. 7's terms);
+            ``pair`` is ``(t, t)`` where a single trajectory t holds the law.
+        """
+        row = bisect.bisect_right(self._r_edges_list, r_hat) - 1
+        row = min(max(row, 0), len(self._cells) - 1)
+        pushes, segments = self._rows[row]
+        s = min(max(bisect.bisect_right(pushes, p_hat) - 1, 0), len(segments) - 1)
+        seg = segments[s]
+        p_a, p_b = pushes[s], pushes[min(s + 1, len(pushes) - 1)]
+        if seg.split is not None:
+            w = 0.0 if p_hat < seg.split else 1.0
+        else:
+            w = float(min(max((p_hat - p_a) / (p_b - p_a), 0.0), 1.0)) if p_b > p_a else 0.0
+        y = (x_hat * self._sqrt_w).tolist()
+        dist = seg.table @ [1.0, w, w * w, *y, *[w * v for v in y]]
+        k = int(dist.argmin())
+        a = self.arrays
+        cell = bisect.bisect_right(self._p_edges[row], p_hat) - 1
+        others, other_table = self._others[row][min(max(cell, 0), len(self._cells[row]) - 1)]
+        if others.size:
+            d_other = other_table @ [1.0, *y]
+            j = int(d_other.argmin())
+            if d_other[j] < dist[k]:
+                i = int(others[j])
+                traj = int(self._knot_traj[i])
+                knot = i - int(a["offsets"][traj])
+                return Lookup(traj, knot, a["xs"][i], a["us"][i], a["K"][i], (traj, traj), 0.0)
+        if w == 0.0 or w == 1.0:
+            i = int((seg.knots_a if w == 0.0 else seg.knots_b)[k])
+            traj = seg.pair[int(w)]
+            knot = i - int(a["offsets"][traj])
+            return Lookup(traj, knot, a["xs"][i], a["us"][i], a["K"][i], (traj, traj), 0.0)
+        x_bar, u_bar, K_bar = self._unstack(seg.start[k] + w * seg.delta[k])
+        return Lookup(seg.pair[int(w > 0.5)], k, x_bar, u_bar, K_bar, seg.pair, w)
+
+    def blended_knot(
+        self, pair: tuple[int, int], weight: float, knot: int
+    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """Knot ``knot`` of the blend ``(1 - weight) pair[0] + weight pair[1]``.
+
+        The knot is clipped to the longer trajectory's last, and on the shorter
+        one to its own last (a settled end holds its last law).
+
+        Returns:
+            ``(knot, x (nx,), u (nu,) [N m], K (nu, nx))`` with the knot as clipped.
+        """
+        offsets = self.arrays["offsets"]
+        i, j = pair
+        n_i, n_j = int(offsets[i + 1] - offsets[i]), int(offsets[j + 1] - offsets[j])
+        knot = min(max(knot, 0), max(n_i, n_j) - 1)
+        seg = self._segments.get((i, j))
+        if i != j and weight != 0.0 and seg is not None and knot < len(seg.start):
+            return (knot, *self._unstack(seg.start[knot] + weight * seg.delta[knot]))
+        ka = int(offsets[i]) + min(knot, n_i - 1)
+        kb = int(offsets[j]) + min(knot, n_j - 1)
+        return (knot, *self._blend(ka, kb, weight))
+
+    def _unstack(self, row: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The x (nx,), u (nu,), K (nu, nx) of a row ``(x, u, K.ravel())`` of a segment."""
+        nx, nu = self.nx, self.nu
+        return row[:nx], row[nx : nx + nu], row[nx + nu :].reshape(nu, nx)
+
+    def _blend(self, ka: int, kb: int, w: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(1 - w)`` times knot ``ka`` plus ``w`` times knot ``kb`` (global indices): x, u, K."""
+        xs, us, gains = self.arrays["xs"], self.arrays["us"], self.arrays["K"]
+        if w == 0.0 or ka == kb:
+            return xs[ka], us[ka], gains[ka]
+        return (
+            xs[ka] + w * (xs[kb] - xs[ka]),
+            us[ka] + w * (us[kb] - us[ka]),
+            gains[ka] + w * (gains[kb] - gains[ka]),
+        )
 
     def nearest(self, x0: np.ndarray, p: float, r: float) -> int:
         """The trajectory whose start ``(x0, p, r)`` is nearest under the paper's D (IV.B)."""
@@ -453,7 +750,7 @@ class TrajectoryLibrary:
                 f"library file {path} was built for another robot model: rebuild it for this one."
             )
         try:
-            library = cls(arrays, manifest.get("settings", {}), manifest["model_hash"])
+            library = cls(arrays, manifest.get("settings", {}), manifest["model_hash"], robot)
         except (LibraryFileError, ValueError, IndexError) as err:
             raise LibraryFileError(f"library file {path} is damaged: {err}") from err
         if library._digest() != manifest.get("arrays_sha256"):
