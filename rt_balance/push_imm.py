@@ -6,45 +6,55 @@ location ``r`` in its state, and the push enters the model as the product
 and a backward push near the hip give the same ankle force, the filter's prior
 ``r`` (mid-link) sits on the wrong side of the sign change of ``df_x/dp``, and
 its first updates move ``p`` the wrong way. A controller acting on that estimate
-picks a trajectory for the wrong push and falls. This estimator removes the
-product: one EKF per location ``r_i`` on a fixed grid, each over
-``y_i = (x, p)`` with ``r = r_i`` known, mixed as an interacting multiple-model
-(IMM) filter (Blom and Bar-Shalom) whose mode probabilities ``mu_i`` come from
-the innovations' likelihoods. Notation::
+picks a trajectory for the wrong push and falls. This estimator splits the
+ambiguity into hypotheses: one EKF per location ``r_i`` on a fixed grid, each
+over ``y_i = (x, p, r)`` with its ``r`` anchored near ``r_i`` (a
+pseudo-measurement ``r = r_i`` of standard deviation half the grid spacing each
+step, so a push between grid points is still found exactly, and each mode keeps
+its own hypothesis where the push is too weak to show its location), mixed as
+an interacting multiple-model (IMM) filter (Blom and Bar-Shalom) whose mode
+probabilities ``mu_i`` come from the innovations' likelihoods. Notation::
 
-    y_i = (x, p)                 (nx + 1,)  mode i: state and push [N] at r = r_i
+    y_i = (x, p, r)              (nx + 2,)  mode i: state, push [N], location [m]
     z   = (q, f_x, f_z)          (nz,)      as for the EKF (eqs. 9, 12)
-    y_i(k+1) = g(y_i, u; r_i) + w,  w ~ N(0, S)        eqs. (8), (11) at r = r_i
+    y_i(k+1) = g(y_i, u) + w,  w ~ N(0, S)             eqs. (8), (11)
+    anchor:  r_i = r + n,  n ~ N(0, (spacing / 2)^2)    each step, before the update
     mixing:  y_0j = sum_i mu_i|j y_i,  P_0j = sum_i mu_i|j (P_i + dy dy')
     mu_j(k) ~ likelihood_j(z(k)) sum_i pi_ij mu_i(k-1)
-    output:  y = sum_j mu_j y_j,  r = sum_j mu_j r_j
+    output:  y = sum_j mu_j y_j
 
 Three further departures from the paper's filter, each measured in closed loop
-with the library controller (see benchmarks/bench_estimator.py):
+with the library controller (the 42 N head push from t = 0, the 50 N pulse and
+the 15/45/25 N sequence all fall under the paper's filter; see the README):
 
-* ``S`` is sized to the model, not the paper's ``0.01^2`` per step: the filter's
-  semi-implicit Euler step errs against a 1 kHz RK4 plant by about 3e-4 rad and
-  2e-3 rad/s per step. With the paper's ``S`` every angle random-walks as much as
-  its sensor noise, the velocities are barely observed and the onset's ankle
-  force is explained by an ankle angle jump instead of the push.
-* The force rows get a linearisation allowance of 0.05 N (the sensor is exact to
-  0.01 N; the ankle angle moves the force by 444 N/rad, so the force measures
-  the ankle angle to 2e-5 rad and ``f_z``'s ``v^2`` terms measure the speeds).
+* The prediction integrates the continuous dynamics by RK4 over T
+  (:meth:`Robot.predict_derivatives`, within 1e-9 rad of the plant) instead
+  of the optimiser's semi-implicit Euler step, which errs by 1e-4 rad and
+  3e-3 rad/s per step. The ankle force measures the ankle angle to 2e-5 rad
+  (444 N/rad against 0.01 N of noise), so that model error alone would hide
+  the push.
+* ``S`` is sized to what the model may still miss (1e-4 rad, 1e-3 rad/s per
+  step: a push between grid points, a plant that is not exactly the model),
+  not the paper's ``0.01^2``. With the paper's ``S`` every angle random-walks
+  as much as its sensor noise, and linearised along the true motion the push
+  stays uncertain by more than 10 N for the first 0.25 s; with this one it is
+  within 3 N after 20 ms. ``P0`` says the robot starts at rest (3 mrad,
+  0.01 rad/s). The force rows get a linearisation allowance of 0.05 N.
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
   squared exceeds ``onset_nis`` (the 0.9999 chi-square quantile by default) the
   update is redone with the push variance of every mode inflated by
-  ``onset_std^2`` and the mode probabilities reset to uniform. A push starting
-  then is found in that step (42 N at the head 0.5 s after standing, under the
-  library controller: 43.6 +- 1.7 N, r at the head, after one step) instead of
+  ``onset_std^2``. The mode probabilities are kept: a change of the push size
+  says nothing about its location, and reopening them let a mode far from the
+  truth win one step with a wild push (133 N at r = 0.435 m for a 50 N head
+  push, and the foot tilted). A push starting is found in that step instead of
   being crept up to at 1 N per step, or gated and the filter re-initialised.
 
-Known limits (measured, not yet fixed): under the unclipped LQR of
-tests/test_estimator.py the same 42 N onset is taken for a push at r = 0.435 m
-(the grid point nearest the sign change of ``df_x/dp``) of 70-116 N for 0.5 s
-before the head wins; a push between grid points biases ``p`` (25 N at 0.3 m:
-8 N off); the state is over-confident against the 1 ms plant (86% inside 3
-sigma, the EKF's test asks 99%); a push from t = 0 (no standing first) is still
-mistaken for an ankle lean; and four modes cost about four EKF steps.
+Measured with the library controller on the true state driving the plant
+and this filter riding along (paper noise, seeds 0-2): after a push changes,
+``p`` stays within 2 N and ``r`` within 0.05 m from 0.06-0.6 s on (mean; the
+slowest seed of the 42 N push 1.7 s, of the 50 N pulse's end 2.8 s), and the
+state lies within 3 sigma 91-100 % of the time. Four modes cost about four
+EKF steps.
 
 Hardening as in :class:`~rt_balance.estimator.Ekf`: Joseph-form updates kept
 symmetric; non-finite, absurd or stuck components dropped; a component whose
@@ -78,9 +88,14 @@ class PushImmSettings:
     Attributes:
         locations: Number of grid points ``r_i``, evenly spaced on the pushed link
             from its joint to its end (>= 1).
+        rk4: Predict with :meth:`Robot.predict_derivatives` (RK4 over T, within
+            1e-9 rad of the continuous dynamics); False: the optimiser's
+            semi-implicit Euler step of eq. (2), 1e-4 rad off per step.
         angle_std: Process noise per step on the angles [rad].
         velocity_std: Process noise per step on the velocities [rad/s].
         push_std: Process noise per step on the push [N] (random walk).
+        location_std: Process noise per step on each mode's push location [m]
+            (the paper's 0.01).
         angle_noise: Measurement noise of the angles [rad] (the paper's 0.01).
         force_noise: Measurement noise of the ankle force [N] (the paper's 0.01).
         force_model_std: Linearisation allowance added to the force rows [N].
@@ -100,13 +115,15 @@ class PushImmSettings:
     """
 
     locations: int = 4
-    angle_std: float = 5e-4
-    velocity_std: float = 2e-3
+    rk4: bool = True
+    angle_std: float = 1e-4
+    velocity_std: float = 1e-3
     push_std: float = 1.0
+    location_std: float = 0.01
     angle_noise: float = 0.01
     force_noise: float = 0.01
     force_model_std: float = 0.05
-    initial_std: tuple[float, float, float] = (0.01, 0.05, 20.0)
+    initial_std: tuple[float, float, float] = (0.003, 0.01, 20.0)
     switch: float = 0.01
     mode_floor: float = 1e-4
     onset_probability: float = 0.9999
@@ -121,6 +138,7 @@ class PushImmSettings:
             self.angle_std,
             self.velocity_std,
             self.push_std,
+            self.location_std,
             self.angle_noise,
             self.force_noise,
             self.onset_std,
@@ -141,7 +159,7 @@ class PushImmSettings:
 
 
 class PushImm:
-    """IMM over push locations; each mode an EKF over ``(x, p)`` at a fixed ``r_i``.
+    """IMM over push locations; each mode an EKF over ``(x, p, r)`` anchored near ``r_i``.
 
     Same interface as :class:`rt_balance.estimator.Ekf`: :meth:`reset`,
     :meth:`step` ``(u_prev, z) -> Estimate`` and :attr:`estimate`.
@@ -160,26 +178,35 @@ class PushImm:
         self.r_max = float(robot.lengths[robot.push_link])
         n = s.locations
         self.locations = np.array([self.r_max]) if n == 1 else np.linspace(0.0, self.r_max, n)
-        nm = nx + 1
+        nm = nx + 2
+        spacing = self.r_max / max(n - 1, 1)
+        self._anchor_var = (0.5 * spacing) ** 2
         self.S = np.diag(
             np.concatenate(
-                (np.full(nq, s.angle_std**2), np.full(nx - nq, s.velocity_std**2), [s.push_std**2])
+                (
+                    np.full(nq, s.angle_std**2),
+                    np.full(nx - nq, s.velocity_std**2),
+                    [s.push_std**2, s.location_std**2],
+                )
             )
         )
         force_var = s.force_noise**2 + s.force_model_std**2
         self.T = np.diag(np.concatenate((np.full(nq, s.angle_noise**2), [force_var] * 2)))
         q0, v0, p0 = s.initial_std
-        self.P0 = np.diag(np.concatenate((np.full(nq, q0), np.full(nx - nq, v0), [p0])) ** 2)
+        self.P0 = np.diag(
+            np.concatenate((np.full(nq, q0), np.full(nx - nq, v0), [p0, 0.5 * spacing])) ** 2
+        )
         self._pi = np.full((n, n), s.switch / max(n - 1, 1))
         np.fill_diagonal(self._pi, 1.0 - s.switch if n > 1 else 1.0)
         self._onset = chi2_quantile(s.onset_probability, self.nz)
         self._gate1 = chi2_quantile(s.gate_probability, 1)
         self._eye = np.eye(nm)
+        self._predict = robot.predict_derivatives if s.rk4 else robot.step_derivatives
         self._H = np.zeros((self.nz, nm))
         self._H[:nq, :nq] = np.eye(nq)
         vmax = 5.0 * robot.v_max
-        self._lo = np.concatenate((robot.q_lower - 1.0, -vmax, [-s.push_limit]))
-        self._hi = np.concatenate((robot.q_upper + 1.0, vmax, [s.push_limit]))
+        self._lo = np.concatenate((robot.q_lower - 1.0, -vmax, [-s.push_limit, 0.0]))
+        self._hi = np.concatenate((robot.q_upper + 1.0, vmax, [s.push_limit, self.r_max]))
         self._var_max = 1e4 * np.diag(self.P0)
         self.reset()
 
@@ -187,8 +214,9 @@ class PushImm:
 
     def reset(self) -> None:
         """Start again upright at rest, no push, every location equally likely."""
-        n, nm = len(self.locations), self.nx + 1
+        n, nm = len(self.locations), self.nx + 2
         self._ys = np.zeros((n, nm))
+        self._ys[:, -1] = self.locations
         self._Ps = np.repeat(self.P0[None], n, axis=0)
         self._mu = np.full(n, 1.0 / n)
         self.outliers = 0
@@ -254,20 +282,26 @@ class PushImm:
         for j in range(n):
             dy = self._ys - ys0[j]
             Ps0[j] = np.einsum("i,ijk->jk", W[:, j], self._Ps + dy[:, :, None] * dy[:, None, :])
-        # Prediction (eqs. 13, 15, 16 at r = r_j) and the linearised measurement (eq. 14).
+        # Prediction (eqs. 13, 15, 16), the anchor of r near r_j, and the
+        # linearised measurement (eq. 14).
         preds = []
-        for j, r in enumerate(self.locations.tolist()):
+        for j, r_j in enumerate(self.locations.tolist()):
             y, P = ys0[j], Ps0[j]
-            d = robot.step_derivatives(y[:nx], u, y[nx], r)
+            r = min(max(float(y[nx + 1]), 0.0), self.r_max)
+            d = self._predict(y[:nx], u, y[nx], r)
             F = self._eye.copy()
             F[:nx, :nx] = d.fx
             F[:nx, nx] = d.fp
+            F[:nx, nx + 1] = d.fr
             P = F @ P @ F.T + self.S
             y = np.concatenate((d.x_next, y[nx:]))
+            y, P = _anchor(y, P, r_j, self._anchor_var)
+            r = min(max(float(y[nx + 1]), 0.0), self.r_max)
             a = robot.ankle_force_derivatives(y[:nx], u, y[nx], r)
             H = self._H.copy()
             H[nq:, :nx] = a.dx
             H[nq:, nx] = a.dp
+            H[nq:, nx + 1] = a.dr
             e = z - np.concatenate((y[:nq], a.f))
             preds.append((y, P, H, np.where(usable, e, 0.0)))
         idx = np.flatnonzero(usable)
@@ -278,7 +312,6 @@ class PushImm:
             logger.debug("push onset: best mode NIS %.1f", best)
             for _, P, _, _ in preds:
                 P[nx, nx] += self.settings.onset_std**2
-            c = np.full(n, 1.0 / n)
         # Per-component gate on the mode-combined innovation covariance.
         gated_mask = np.zeros(self.nz, dtype=bool)
         if idx.size:
@@ -311,7 +344,7 @@ class PushImm:
                 sign, logdet = np.linalg.slogdet(Sn)
                 loglik[j] = -0.5 * (nis + logdet) if sign > 0 else -math.inf
                 nis_out += c[j] * nis
-            ys[j], Ps[j] = y, 0.5 * (P + P.T)
+            ys[j], Ps[j] = _onto_link(y, 0.5 * (P + P.T), self.r_max)
         lw = np.log(np.maximum(c, 1e-300)) + loglik
         lw -= lw.max()
         mu = np.exp(lw)
@@ -343,6 +376,7 @@ class PushImm:
         q = np.clip(np.where(np.isfinite(q), q, 0.0), self.robot.q_lower, self.robot.q_upper)
         self._ys = np.zeros_like(self._ys)
         self._ys[:, :nq] = q
+        self._ys[:, -1] = self.locations
         self._Ps = np.repeat(self.P0[None], n, axis=0)
         self._mu = np.full(n, 1.0 / n)
         self._rejected[:] = 0
@@ -353,18 +387,15 @@ class PushImm:
         self, nis: float, e: np.ndarray, used: np.ndarray, dropped: int, gated: int, reinit: bool
     ) -> Estimate:
         nx, mu = self.nx, self._mu
-        ym = mu @ self._ys
-        r = float(mu @ self.locations)
-        dy = self._ys - ym
+        y = mu @ self._ys
+        dy = self._ys - y
         var = mu @ (np.diagonal(self._Ps, axis1=1, axis2=2) + dy * dy)
-        r_var = float(mu @ (self.locations - r) ** 2)
-        y = np.concatenate((ym, [r]))
         return Estimate(
             x=y[:nx].copy(),
             p=float(y[nx]),
-            r=min(max(r, 0.0), self.r_max),
+            r=min(max(float(y[nx + 1]), 0.0), self.r_max),
             y=y,
-            P_diag=np.concatenate((var, [r_var])),
+            P_diag=var,
             nis=nis,
             innovation=np.where(np.isfinite(e), e, 0.0),
             used=used.copy(),
@@ -374,6 +405,35 @@ class PushImm:
             reinitialised=reinit,
             resets=self.resets,
         )
+
+
+def _anchor(y: np.ndarray, P: np.ndarray, r_j: float, var: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pseudo-measurement ``r = r_j`` with variance ``var`` [m^2] on a mode's ``(x, p, r)``.
+
+    Keeps each mode near its own grid location where the push is weak or
+    absent (``r`` unobservable), so that the modes still span the link when a
+    new push comes; under a push the force's information outweighs it. A
+    scalar update: ``P - P_r P_r' / (P_rr + var)``, symmetric by construction.
+    """
+    Pr = P[-1].copy()
+    s = Pr[-1] + var
+    y = y + Pr * ((r_j - y[-1]) / s)
+    g = Pr / math.sqrt(s)
+    return y, P - g[:, None] * g
+
+
+def _onto_link(y: np.ndarray, P: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """A mode's estimate with ``r`` projected onto ``[0, r_max]`` along its covariance.
+
+    The estimate projection of constrained Kalman filtering (as the EKF's): ``x``
+    and ``p`` move with ``r`` as far as they are correlated with it.
+    """
+    r = float(y[-1])
+    bound = min(max(r, 0.0), r_max)
+    if bound != r and P[-1, -1] > 0.0:
+        y = y - P[:, -1] * ((r - bound) / P[-1, -1])
+        y[-1] = bound
+    return y, P
 
 
 def _nis(P: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray) -> float:

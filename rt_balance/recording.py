@@ -26,7 +26,7 @@ estimate/covariance         nx + 2   diagonal of the EKF covariance P(k|k)
 estimate/nis                1        normalised innovation squared
 estimate/faults             3        components dropped, components gated, re-initialised (0/1)
 library/choice              2        trajectory index, knot index (-1: none)
-qp/active                   nu*2+6   1 where the command sits on a limit (names logged static)
+qp/active                   limits   1 where the command sits on a limit (names logged static)
 qp/status                   2        status code (see :data:`QP_STATUS`), fallback (0/1)
 cop/true                    1        centre of pressure of the true state and command [m]
 cop/estimate                1        centre of pressure at the estimate [m]
@@ -87,6 +87,7 @@ QP_STATUS = (
     "bad_input",
     "end_infeasible",
     "infeasible",
+    "joint_infeasible",
 )
 """QP status codes logged under ``qp/status`` (index in this tuple)."""
 

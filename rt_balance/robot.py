@@ -117,6 +117,9 @@ class AnkleForceDerivatives:
         du: (2, nu) df/du.
         dp: (2,) df/dp.
         dr: (2,) df/dr.
+        a: (nv,) the joint accelerations [rad/s^2] at the point, by ABA.
+        minv: (nv, nu) their slope in u, ``M(q)^-1``: ``a(u') = a + minv (u' - u)``
+            exactly (at a fixed state and push the accelerations are affine in u).
 
     """
 
@@ -125,6 +128,8 @@ class AnkleForceDerivatives:
     du: np.ndarray
     dp: np.ndarray
     dr: np.ndarray
+    a: np.ndarray
+    minv: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -511,6 +516,40 @@ class Robot:
             x_next, jac[:, :nx], jac[:, nx : nx + nu], jac[:, nx + nu], jac[:, nx + nu + 1]
         )
 
+    def predict_derivatives(
+        self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0
+    ) -> StepDerivatives:
+        """The state one period T ahead by RK4, with the Jacobians of :meth:`step_derivatives`.
+
+        For an estimator's prediction, whose model must match the continuous
+        dynamics rather than the optimiser's discrete eq. (2): with the torque
+        and push held over T, one classical RK4 step of T follows the continuous
+        dynamics to about 1e-9 rad and 1e-7 rad/s per step on the paper's robot
+        (its fastest motions take tenths of a second), where the semi-implicit
+        Euler step of eq. (2) is off by 1e-4 rad and 3e-3 rad/s. The ankle force
+        measures the ankle angle to 2e-5 rad (444 N/rad against 0.01 N of noise),
+        so that error would swamp what the force says about the push. The
+        Jacobians (for the covariance) stay those of the Euler step, first-order
+        accurate in T.
+
+        Returns:
+            ``x_next`` (nx,) by RK4, ``fx``, ``fu``, ``fp``, ``fr`` as :meth:`step_derivatives`.
+        """
+        d = self.step_derivatives(x, u, p, r)
+        nq, h = self.nq, self.T
+
+        def rate(s: np.ndarray) -> np.ndarray:
+            q = s[:nq]
+            tau = u + self._push_torque(q, p, r) if p else u
+            return np.concatenate((s[nq:], pin.aba(self.model, self.data, q, s[nq:], tau)))
+
+        k1 = rate(x)
+        k2 = rate(x + 0.5 * h * k1)
+        k3 = rate(x + 0.5 * h * k2)
+        k4 = rate(x + h * k3)
+        x_next = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        return StepDerivatives(x_next, d.fx, d.fu, d.fp, d.fr)
+
     # --------------------------------------------------------------- ankle force
 
     def ankle_force(
@@ -547,7 +586,13 @@ class Robot:
         jac[0, -2] -= 1.0
         f = self.data.dhg.linear[::2] + np.array([-p, self.total_mass * self.g])
         return AnkleForceDerivatives(
-            f, jac[:, :nx], jac[:, nx : nx + nu], jac[:, nx + nu], jac[:, nx + nu + 1]
+            f,
+            jac[:, :nx],
+            jac[:, nx : nx + nu],
+            jac[:, nx + nu],
+            jac[:, nx + nu + 1],
+            a,
+            jac_a[:, nx : nx + nu],
         )
 
     def step_and_force(

@@ -7,6 +7,7 @@ ankle height ``h``, all at the current estimate ``(x_hat, p_hat, r_hat)``)::
     subject to  -u_max <= u <= u_max                              torque box
                 (heel + m) f_z(u) <= tau_a - h f_x(u) <= (toe - m) f_z(u)   foot flat
                 f_z(u) >= F_Z_MIN                                  foot loaded
+                a_min(x_hat) <= a(u) <= a_max(x_hat)               joint can stop
 
 with ``f(u) = f(x_hat, u_prev, p_hat, r_hat) + df/du (u - u_prev)`` the ankle
 force, exactly affine in ``u`` (shifted to pass through the measured ankle force
@@ -28,14 +29,30 @@ a single active row (the toe or the heel: about nine in ten of the steps with
 an active limit in the benchmark's recoveries) is the projection onto that
 row, checked against the KKT conditions.
 
+The joint rows (beyond the paper) keep every joint able to stop inside its
+range: with ``a(u) = a(u_prev) + M^-1 (u - u_prev)`` exactly affine in u and
+the step's semi-implicit Euler ``v+ = v + T a``, ``q+ = q + T v+``, the
+velocity after the step must be one the joint can brake from at ``brake``
+[rad/s^2] before ``margin`` short of its limit::
+
+    v+ >= beta T - sqrt(beta^2 T^2 + 2 beta (q - q_lower - margin))   (and <= mirrored)
+
+(the larger root of ``v+^2 = 2 beta (q + T v+ - q_lower - margin)``; at or past
+the margin, ``v+`` must not point further out). The library's deepest
+recoveries plan the hip to within 0.03 rad of its flexion limit; under
+estimation error the feedback of eq. (7) overshoots it by tenths of a radian
+(the 42 N head push with the IMM estimator fell so at 0.45 s), and these rows
+brake the joint in time instead.
+
 When proxsuite does not return a finite point that meets every row, the
 exact projection of ``u_des`` onto the polytope is computed instead by
-enumerating the active sets of at most ``nu`` rows (``sum_k C(2 nu + 6, k)``
-small solves: 56 for two joints, batched by size: about 0.2 ms), and the
-fallback is counted. If the limits admit no torque, the end-of-step rows are
-dropped first (status ``"end_infeasible"``); if even the rows at the estimate
-admit none, the command keeps the torque box and puts the centre of pressure
-as near the sole as the box allows (``"infeasible"``).
+enumerating the active sets of at most ``nu`` rows (``sum_k C(2 nu + 6 + 2 nq, k)``
+small solves: 105 for two joints, batched by size), and the fallback is
+counted. If the limits admit no torque, the joint rows are dropped first
+(status ``"joint_infeasible"``), then the end-of-step rows
+(``"end_infeasible"``); if even the rows at the estimate admit none, the
+command keeps the torque box and puts the centre of pressure as near the sole
+as the box allows (``"infeasible"``).
 
 Cost (the step's budget is 0.5 ms p99): the three robot calls that linearise
 the ankle force at the estimate and at the end of the step take most of a
@@ -58,7 +75,7 @@ import proxsuite
 from rt_balance.robot import Foot, Robot
 from rt_balance.trajopt.problem import F_Z_MIN
 
-__all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "limit_names"]
+__all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "joint_rows", "limit_names"]
 
 log = logging.getLogger(__name__)
 
@@ -211,8 +228,51 @@ def _rows(
     return A, b
 
 
+def joint_rows(
+    robot: Robot,
+    x: np.ndarray,
+    u_prev: np.ndarray,
+    a: np.ndarray,
+    minv: np.ndarray,
+    brake: float,
+    margin: float,
+) -> tuple[list[list[float]], list[float]]:
+    """The joint rows ``A u <= b`` (lower, then upper, per joint) of the module docstring.
+
+    Args:
+        robot: The model. x: (nx,) state. u_prev: (nu,) the torque [N m] at
+            which ``a`` (nv,) [rad/s^2] and its slope ``minv`` (nv, nu) were
+            taken (exact: the accelerations are affine in u, see
+            :class:`~rt_balance.robot.AnkleForceDerivatives`). brake:
+            Deceleration a joint can count on [rad/s^2]. margin: Distance
+            kept from each joint limit [rad].
+
+    Returns:
+        A as 2 nq lists of nu floats, b as 2 nq floats.
+    """
+    nq, T = robot.nq, robot.T
+    a0, minv = a.tolist(), minv.tolist()
+    q, v = x[:nq].tolist(), x[nq:].tolist()
+    prev = _floats(u_prev)
+    bt = brake * T
+    A: list[list[float]] = []
+    b: list[float] = []
+    for j in range(nq):
+        row = minv[j]
+        offset = a0[j] - _dot(row, prev)  # a_j(u) = offset + row u
+        room_low = q[j] - robot.q_lower[j] - margin
+        room_high = robot.q_upper[j] - margin - q[j]
+        v_low = bt - math.sqrt(bt * bt + 2.0 * brake * room_low) if room_low > 0.0 else 0.0
+        v_high = math.sqrt(bt * bt + 2.0 * brake * room_high) - bt if room_high > 0.0 else 0.0
+        A.append([-w for w in row])
+        b.append(offset - (v_low - v[j]) / T)
+        A.append(list(row))
+        b.append((v_high - v[j]) / T - offset)
+    return A, b
+
+
 def limit_names(robot: Robot) -> tuple[str, ...]:
-    """Names of the QP's limits, in row order: box maxima, box minima, foot rows."""
+    """Names of the QP's limits, in row order: box maxima, box minima, foot rows, joint rows."""
     return (
         *(f"{j}_max" for j in robot.joint_names),
         *(f"{j}_min" for j in robot.joint_names),
@@ -222,6 +282,7 @@ def limit_names(robot: Robot) -> tuple[str, ...]:
         "toe_end",
         "heel_end",
         "lift_end",
+        *(f"{j}_{side}_stop" for j in robot.joint_names for side in ("low", "high")),
     )
 
 
@@ -240,6 +301,12 @@ class TorqueQP:
         one_row: Answer a solve whose minimiser has a single active row in
             closed form (:func:`_one_active_row`) instead of calling proxsuite
             (False: proxsuite solves whenever a limit is active).
+        brake: Deceleration [rad/s^2] the joint rows count on to stop a joint
+            before its limit, or None for no joint rows (their rows are then
+            ``0 <= 1``). The default 15 rad/s^2 lets the hip brake from the
+            5 rad/s of the 42 N recovery within 0.8 rad, and is a tenth of
+            what its torque limit gives the torso alone.
+        joint_margin: Distance [rad] the joint rows keep from each joint limit.
 
     Attributes:
         fallbacks: Number of solves that fell back to the exact projection.
@@ -258,9 +325,17 @@ class TorqueQP:
         max_iter: int = 50,
         end_rows: bool = True,
         one_row: bool = True,
+        brake: float | None = 15.0,
+        joint_margin: float = 0.01,
     ) -> None:
         if not 0.0 <= cop_margin < 0.5 * min(robot.foot.toe, -robot.foot.heel):
             raise ValueError(f"cop_margin {cop_margin} m must lie in [0, a half of the sole).")
+        if brake is not None and not (math.isfinite(brake) and brake > 0.0):
+            raise ValueError(f"brake must be a positive deceleration or None, not {brake}.")
+        if not (math.isfinite(joint_margin) and joint_margin >= 0.0):
+            raise ValueError(f"joint_margin must be a non-negative angle, not {joint_margin}.")
+        self.brake = None if brake is None else float(brake)
+        self.joint_margin = float(joint_margin)
         self.robot = robot
         self.cop_margin = float(cop_margin)
         self.tightening = float(tightening)
@@ -270,16 +345,18 @@ class TorqueQP:
         unit = [[float(i == j) for i in range(nu)] for j in range(nu)]
         self._box_rows = unit + [[-v for v in row] for row in unit]
         self.names = limit_names(robot)
-        self._qp = proxsuite.proxqp.dense.QP(nu, 0, nu + 6)
+        self._n_rows = 6 + 2 * robot.nq
+        self._free_rows = ([[0.0] * nu] * (2 * robot.nq), [1.0] * (2 * robot.nq))
+        self._qp = proxsuite.proxqp.dense.QP(nu, 0, nu + self._n_rows)
         self._qp.settings.eps_abs = 1e-9
         self._qp.settings.eps_rel = 0.0
         self._qp.settings.max_iter = max_iter
         self._qp.settings.verbose = False
         self._initialised = False
         self._H = np.eye(nu)
-        self._C = np.vstack((np.eye(nu), np.zeros((6, nu))))
-        self._lower = np.concatenate((-robot.u_max, np.full(6, -_INF)))
-        self._upper = np.concatenate((robot.u_max, np.zeros(6)))
+        self._C = np.vstack((np.eye(nu), np.zeros((self._n_rows, nu))))
+        self._lower = np.concatenate((-robot.u_max, np.full(self._n_rows, -_INF)))
+        self._upper = np.concatenate((robot.u_max, np.zeros(self._n_rows)))
         self._u_max = robot.u_max.tolist()
         self._r_max = float(robot.lengths[robot.push_link])
         self.fallbacks = 0
@@ -354,9 +431,15 @@ class TorqueQP:
                 A1, b1 = _rows(robot.foot, f1, du_end.tolist(), prev, self.cop_margin)
             else:
                 A1, b1 = A, b
+            if self.brake is not None:
+                Aj, bj = joint_rows(
+                    robot, x_hat, u_lin, d0.a, d0.minv, self.brake, self.joint_margin
+                )
+            else:
+                Aj, bj = self._free_rows
         except (ValueError, TypeError):
             return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
-        A, b = A + A1, b + b1
+        A, b = A + A1 + Aj, b + b1 + bj
         if not math.isfinite(sum(map(sum, A)) + sum(b)):
             return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
         t = self.tightening
@@ -374,6 +457,9 @@ class TorqueQP:
         box, target = np.array(u_max) - t, np.array(des)
         projected = _project(target, G, h, box)
         if projected is None:
+            projected = _project(target, G[:6], h[:6], box)
+            status = "joint_infeasible"
+        if projected is None:
             projected = _project(target, G[:3], h[:3], box)
             status = "end_infeasible" if projected is not None else "infeasible"
         if projected is None:
@@ -389,8 +475,8 @@ class TorqueQP:
         answer; ``"violated"`` if that breaks a true row.
 
         Args:
-            u_des: (nu,) desired torque [N m]. A, b: the 6 foot rows ``A u <= b``
-                (6 lists of nu floats, 6 floats), before the tightening.
+            u_des: (nu,) desired torque [N m]. A, b: the foot and joint rows
+                ``A u <= b`` (lists of nu floats, floats), before the tightening.
         """
         nu = self.robot.nu
         t = self.tightening
@@ -445,7 +531,7 @@ class TorqueQP:
         """True if every row with a multiplier is tight (the KKT point is not stale).
 
         Args:
-            lower, upper: (nu + 6,) the bounds of the rows ``C u`` as given to proxsuite.
+            lower, upper: (nu + 6 + 2 nq,) the bounds of the rows ``C u`` as given to proxsuite.
         """
         res = self._qp.results
         cx, z = (self._C @ res.x).tolist(), res.z.tolist()

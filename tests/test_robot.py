@@ -303,3 +303,32 @@ def test_non_finite_inputs(robot, bad):
         robot.step_derivatives(np.zeros(4), np.array([bad, 0]))
     with pytest.raises(ValueError, match="not finite"):
         robot.ankle_force(np.zeros(4), np.zeros(2), bad, 0.3)
+
+
+def test_prediction_follows_the_continuous_dynamics(robot):
+    """predict_derivatives (RK4 over T) against the closed-form Lagrangian integrated finely.
+
+    Random states anywhere inside the joint, velocity and torque limits: RK4
+    over one 10 ms step stays within 1e-5 (along a recovery, about 1e-7), a
+    thousandth of the semi-implicit Euler step's error.
+    """
+    rng = np.random.default_rng(11)
+    err_rk4, err_euler = [], []
+    for x, u, p, r in random_points(robot, rng, 20, False):
+        r = min(r, robot.head)
+        fine = x.copy()
+        h = robot.T / 200
+
+        def rate(s, u=u, p=p, r=r):
+            return np.concatenate((s[2:], lagrangian_acceleration(s, u, p, r)))
+
+        for _ in range(200):  # midpoint rule, 0.05 ms: error ~1e-12
+            fine = fine + h * rate(fine + 0.5 * h * rate(fine))
+        d = robot.predict_derivatives(x, u, p, r)
+        err_rk4.append(np.abs(d.x_next - fine).max())
+        err_euler.append(np.abs(robot.step(x, u, p, r) - fine).max())
+        s = robot.step_derivatives(x, u, p, r)
+        for a, b in ((d.fx, s.fx), (d.fu, s.fu), (d.fp, s.fp), (d.fr, s.fr)):
+            np.testing.assert_array_equal(a, b)
+    assert max(err_rk4) < 1e-5
+    assert max(err_rk4) < 1e-3 * max(err_euler)

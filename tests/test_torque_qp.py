@@ -55,21 +55,55 @@ def end_rows(x, p, r, margin, u_prev):
     return G, h
 
 
-def all_rows(x, p, r, margin, u_prev):
+def stopping_speed(room, brake, T):
+    """Largest |v+| from which a joint stops within room [rad] after a step of T, by bisection.
+
+    The condition of the joint rows, ``v+^2 <= 2 brake (room - T |v+|)``, solved
+    numerically (the QP uses the closed-form root).
+    """
+    if room <= 0.0:
+        return 0.0
+    lo, hi = 0.0, room / T
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mid * mid <= 2.0 * brake * (room - T * mid) else (lo, mid)
+    return lo
+
+
+def stop_rows(x, p, r, u_prev, brake=15.0, margin=0.01):
+    """Joint rows G u <= h: accelerations from Robot.acceleration at unit torques (affine in u)."""
+    nq, nu, T = ROBOT.nq, ROBOT.nu, ROBOT.T
+    a0 = ROBOT.acceleration(x, np.zeros(nu), p, r)
+    J = np.column_stack([ROBOT.acceleration(x, np.eye(nu)[i], p, r) - a0 for i in range(nu)])
+    G, h = [], []
+    for j in range(nq):
+        q, v = x[j], x[nq + j]
+        v_low = -stopping_speed(q - ROBOT.q_lower[j] - margin, brake, T)
+        v_high = stopping_speed(ROBOT.q_upper[j] - margin - q, brake, T)
+        # v+ = v + T (a0 + J u) within [v_low, v_high]
+        G += [-J[j], J[j]]
+        h += [a0[j] - (v_low - v) / T, (v_high - v) / T - a0[j]]
+    return np.array(G), np.array(h)
+
+
+def all_rows(x, p, r, margin, u_prev, joints=True):
     G0, h0 = independent_rows(x, p, r, margin)
     G1, h1 = end_rows(x, p, r, margin, u_prev)
-    return np.vstack((G0, G1)), np.concatenate((h0, h1))
+    if not joints:
+        return np.vstack((G0, G1)), np.concatenate((h0, h1))
+    G2, h2 = stop_rows(x, p, r, u_prev)
+    return np.vstack((G0, G1, G2)), np.concatenate((h0, h1, h2))
 
 
-def feasible(x, p, r, margin, u_prev=None):
+def feasible(x, p, r, margin, u_prev=None, joints=False):
     """True if some torque in the box meets the foot rows (an LP, scipy's HiGHS).
 
-    With u_prev, the end-of-step rows too.
+    With u_prev, the end-of-step rows too; with joints, the joint rows as well.
     """
     if u_prev is None:
         G, h = independent_rows(x, p, r, margin)
     else:
-        G, h = all_rows(x, p, r, margin, u_prev)
+        G, h = all_rows(x, p, r, margin, u_prev, joints)
     bounds = [(-m, m) for m in ROBOT.u_max]
     res = linprog(np.zeros(ROBOT.nu), A_ub=G, b_ub=h - 1e-5, bounds=bounds, method="highs")
     return res.status == 0
@@ -86,9 +120,9 @@ def check_limits(u, x, p, r):
     assert ROBOT.foot.heel * fz - TOL <= moment <= ROBOT.foot.toe * fz + TOL
 
 
-def reference_projection(u_des, x, p, r, margin, u_prev):
+def reference_projection(u_des, x, p, r, margin, u_prev, joints=True):
     """Nearest torque inside the limits by scipy's SLSQP (an independent solver)."""
-    G, h = all_rows(x, p, r, margin, u_prev)
+    G, h = all_rows(x, p, r, margin, u_prev, joints)
     cons = [{"type": "ineq", "fun": lambda u: h - G @ u, "jac": lambda u: -G}]
     bounds = [(-m, m) for m in ROBOT.u_max]
     start = np.clip(u_des, -ROBOT.u_max, ROBOT.u_max)
@@ -124,14 +158,17 @@ def _check_case(qp, u_des, x, push, u_prev):
         # Every limit at the estimate is met whenever some torque meets them.
         assert res.status != "infeasible"
         check_limits(res.u, x, p, r)
-    if feasible(x, p, r, qp.cop_margin, u_prev):
-        # With the end-of-step rows too: optimal, no farther from u_des than an
-        # independent solver's answer.
-        assert res.status not in ("infeasible", "end_infeasible")
-        G, h = all_rows(x, p, r, qp.cop_margin, u_prev)
-        assert np.all(G @ res.u <= h + 1e-5)
-        ref = reference_projection(u_des, x, p, r, qp.cop_margin, u_prev)
-        assert np.linalg.norm(res.u - u_des) <= np.linalg.norm(ref - u_des) + 1e-4
+    for joints in (True, False):
+        if feasible(x, p, r, qp.cop_margin, u_prev, joints):
+            # With the end-of-step rows too (and the joint rows, when they admit a
+            # torque): optimal, no farther from u_des than an independent solver's answer.
+            bad = ("infeasible", "end_infeasible") + (("joint_infeasible",) if joints else ())
+            assert res.status not in bad
+            G, h = all_rows(x, p, r, qp.cop_margin, u_prev, joints)
+            assert np.all(G @ res.u <= h + 1e-5)
+            ref = reference_projection(u_des, x, p, r, qp.cop_margin, u_prev, joints)
+            assert np.linalg.norm(res.u - u_des) <= np.linalg.norm(ref - u_des) + 1e-4
+            break
     return res
 
 
@@ -285,3 +322,22 @@ def test_a_single_active_row_skips_proxsuite():
     assert res.status == "solved" and not res.fallback and "toe" in res.active
     assert qp.closed_forms == 1 and not qp._initialised  # proxsuite never ran
     check_limits(res.u, x, 0.0, ROBOT.head)
+
+
+@pytest.mark.parametrize("hip, speed", [(-1.6, -4.2), (-1.8, -3.5), (-1.9, -3.0)])
+def test_joint_rows_brake_a_hip_heading_for_its_flexion_limit(hip, speed):
+    """A hip flexing fast near its limit gets the extension torque that lets it stop in time."""
+    x = np.array([0.05, hip, 0.2, speed])
+    zero = np.zeros(ROBOT.nu)
+    res = TorqueQP(ROBOT).solve(zero, x, 0.0, ROBOT.head, zero)
+    assert res.status == "solved" and "hip_low_stop" in res.active
+    check_limits(res.u, x, 0.0, ROBOT.head)
+    G, h = stop_rows(x, 0.0, ROBOT.head, zero)
+    assert np.all(G @ res.u <= h + 1e-6)
+    # After the step the hip can still stop, braking at 15 rad/s^2, 0.01 rad short of its limit.
+    v_next = ROBOT.step(x, res.u)[3]
+    q_next = ROBOT.step(x, res.u)[1]
+    assert v_next**2 <= 2 * 15.0 * (q_next - ROBOT.q_lower[1] - 0.01) + 1e-6
+    # Without the joint rows the same u_des is left alone and the hip cannot stop.
+    free = TorqueQP(ROBOT, brake=None).solve(zero, x, 0.0, ROBOT.head, zero)
+    assert np.allclose(free.u, zero) and not np.all(G @ free.u <= h + 1e-6)
