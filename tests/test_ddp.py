@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rt_balance.robot import Robot
-from rt_balance.trajopt.ddp import DdpSettings, _Ddp, solve_ddp
+from rt_balance.trajopt.ddp import DdpSettings, _Ddp, _Step, policy_rollout, solve_ddp
 from rt_balance.trajopt.optimal import optimal_trajectory
 from rt_balance.trajopt.problem import Problem, Status
 from rt_balance.trajopt.small_qp import active_set_law, solve_small_qp
@@ -122,6 +122,37 @@ def test_combined_robot_calls_match_the_per_knot_ones(robot):
         robot.trajectory_derivatives(xs, us, push + np.array([0.0, 1.0]))
     with pytest.raises(ValueError, match="finite"):
         robot.trajectory_derivatives(np.full_like(xs, np.nan), us, push)
+
+
+def test_forward_pass_step_matches_the_robot(robot):
+    """The forward pass's unchecked step is Robot.step_and_force, pushed or not."""
+    rng = np.random.default_rng(6)
+    step = _Step(robot)
+    for k in range(30):
+        x = np.concatenate((rng.uniform(robot.q_lower, robot.q_upper), rng.uniform(-2, 2, 2)))
+        u = rng.uniform(-robot.u_max, robot.u_max)
+        p, r = (0.0, 0.0) if k < 3 else (rng.uniform(-80.0, 80.0), rng.uniform(0.0, robot.head))
+        x_next, fx, fz = step(x, u, p, r)
+        want_x, want_f = robot.step_and_force(x, u, p, r)
+        np.testing.assert_allclose(x_next, want_x, rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose([fx, fz], want_f, rtol=1e-13, atol=1e-9)
+
+
+def test_policy_rollout_reproduces_its_own_trajectory_and_keeps_the_limits(robot, head42):
+    problem, _, ddp = head42
+    xs, us, force = policy_rollout(problem, ddp.xs, ddp.us, ddp.K)
+    np.testing.assert_allclose(xs, ddp.xs, atol=1e-6)
+    np.testing.assert_allclose(us, ddp.us, atol=1e-4)
+    # Under a harder push the law is clipped to the box and kept inside the foot rows.
+    harder = Problem.build(robot, np.zeros(robot.nx), (43.0, robot.head), problem.N)
+    xs, us, force = policy_rollout(harder, ddp.xs, ddp.us, ddp.K)
+    assert np.all(np.abs(us) <= harder.u_max)
+    assert harder.foot_values(us, force).max() <= 1e-9
+    assert np.abs(xs[-1] - ddp.xs[-1]).max() > 1e-3  # it did move
+    for k in range(0, problem.N, 30):
+        x_next, f = robot.step_and_force(xs[k], us[k], *harder.push[k])
+        np.testing.assert_allclose(xs[k + 1], x_next, atol=1e-12)
+        np.testing.assert_allclose(force[k], f, atol=1e-9)
 
 
 def test_foot_rows_and_jacobians_match_problem_path(robot):

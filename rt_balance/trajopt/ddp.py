@@ -55,14 +55,16 @@ import math
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
+import pinocchio as pin
 
 from rt_balance.cost import lqr
-from rt_balance.robot import Equilibrium
+from rt_balance.robot import Equilibrium, Robot
 from rt_balance.trajopt.problem import F_Z_MIN, Problem, Status, TrajectoryResult
-from rt_balance.trajopt.small_qp import active_set_law, solve_small_qp
+from rt_balance.trajopt.small_qp import law_kernel, qp_kernel, solve_small_qp
 
-__all__ = ["DdpSettings", "lqr_guess", "solve_ddp"]
+__all__ = ["DdpSettings", "lqr_guess", "policy_rollout", "solve_ddp"]
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +98,10 @@ class DdpSettings:
             run until the expected merit reduction falls below
             ``switch (1 + |merit|)``; from then on, and for the returned gains, the
             exact DDP expansion with ``V_x . f_zz``. ``inf``: exact throughout.
+        reuse: The second derivatives are computed again only once the nominal
+            has moved more than this [rad, rad/s] from where they were last
+            (they cost nx times the first); the gains returned at convergence
+            always come from ones computed at the solution.
         inner_tol: While a limit is violated, the multipliers are updated as soon
             as the expected merit reduction falls below ``inner_tol (1 + |merit|)``
             (the inner problem needs solving to ``tol`` only once they are met).
@@ -115,6 +121,7 @@ class DdpSettings:
     reg_max: float = 1e8
     max_outer: int = 30
     switch: float = 1e-2
+    reuse: float = 1e-3
     inner_tol: float = 1e-7
     active_weight: float = 1.0
 
@@ -145,6 +152,37 @@ def lqr_guess(problem: Problem) -> np.ndarray:
     return us
 
 
+class _Step:
+    """The discrete step of eq. (2) and the ankle force at one point, for the forward pass.
+
+    :meth:`Robot.step_and_force` less its input checks and array bookkeeping,
+    which cost more than the two Pinocchio calls in a loop over the knots: the
+    rollout's states are checked once, after the loop, and the push by
+    :meth:`Problem.build`.
+    """
+
+    def __init__(self, robot: Robot) -> None:
+        self.model, self.data = robot.model, robot.data
+        self.nq, self.nx, self.T = robot.nq, robot.nx, robot.T
+        self.mass, self.mg = robot.total_mass, robot.total_mass * robot.g
+        self.push_torque = robot._push_torque
+
+    def __call__(
+        self, x: np.ndarray, u: np.ndarray, p: float, r: float
+    ) -> tuple[np.ndarray, float, float]:
+        """(x_next (nx,), f_x, f_z): the next state and the ankle force [N] at (x, u)."""
+        nq, T = self.nq, self.T
+        q, v = x[:nq], x[nq:]
+        tau = u + self.push_torque(q, p, r) if p else u
+        a = pin.aba(self.model, self.data, q, v, tau)
+        x_next = np.empty(self.nx)
+        x_next[nq:] = v + T * a
+        x_next[:nq] = q + T * x_next[nq:]
+        pin.centerOfMass(self.model, self.data, q, v, a)
+        acom = self.data.acom[0]
+        return x_next, self.mass * float(acom[0]) - p, self.mass * float(acom[2]) + self.mg
+
+
 class _Ddp:
     """Preallocated per-knot data and the three passes of one DDP solve.
 
@@ -167,6 +205,7 @@ class _Ddp:
         self.R2 = 2.0 * cost.T * cost.R
         self.P2 = 2.0 * problem.P
         self.toe, self.heel, self.h = problem.toe, problem.heel, robot.foot.ankle_height
+        self.step = _Step(robot)
         # Trajectory and its derivatives.
         self.xs = np.empty((N + 1, nx))
         self.us = np.empty((N, nu))
@@ -174,6 +213,8 @@ class _Ddp:
         self.force = np.empty((N, 2))
         self.force_z = np.empty((N, 2, self.nz))
         self.second_order = False
+        self.second_at: np.ndarray | None = None
+        """The nominal xs (N+1, nx) where J2 and force_zz were last computed."""
         self.J2 = np.zeros((N, nx, self.nz, self.nz))
         self.force_zz = np.zeros((N, 2, self.nz, self.nz))
         # Foot-row multipliers of the knot QPs; augmented-Lagrangian state of the box.
@@ -194,7 +235,9 @@ class _Ddp:
         self.Huu_inv = np.tile(np.eye(nu), (N, 1, 1))
         self.box = np.vstack((np.eye(nu), -np.eye(nu)))
         self.eye_u = np.eye(nu)
-        self.working_sets: list[np.ndarray | None] = [None] * N
+        self.working_sets = np.zeros((N, nu), dtype=np.intp)
+        self.working_size = np.zeros(N, dtype=np.intp)
+        self._no_J2 = np.zeros((0, nx, self.nz * self.nz))
         self.x_upper = problem.x_upper - settings.state_margin
         self.x_lower = problem.x_lower + settings.state_margin
         self.reg = settings.reg_min
@@ -256,7 +299,9 @@ class _Ddp:
         exactly affine in u at the rollout's state makes one small QP. After a
         knot where no torque meets them, the rest of the rollout is only clipped.
         """
-        pb, robot = self.pb, self.pb.robot
+        pb = self.pb
+        step = self.step
+        nu = self.nu
         xs = np.empty_like(self.xs)
         us = np.empty_like(self.us)
         force = np.empty_like(self.force)
@@ -270,73 +315,98 @@ class _Ddp:
         limit = -self.s.foot_margin
         knots = zip(range(self.N), u_ff, self.G, self.xs, push, strict=False)
         project = True
-        try:
-            for k, u_k, G_k, x_k, (p, r) in knots:
-                u = np.minimum(np.maximum(u_k + G_k @ (x - x_k), u_min), u_max)
-                x_next, f = robot.step_and_force(x, u, p, r)
-                fx, fz = f.tolist()
-                moment = float(u[0]) - h * fx
-                if project and max(moment - toe * fz, heel * fz - moment, F_Z_MIN - fz) > limit:
-                    feasible = self._project(k, x, u, f)
-                    if feasible is None:
-                        # No torque keeps the foot flat here: this rollout breaks the
-                        # rows whatever follows, and the merit's penalty judges it.
-                        project = False
-                    else:
-                        u = feasible
-                        x_next, f = robot.step_and_force(x, u, p, r)
-                us[k], force[k] = u, f
-                x = xs[k + 1] = x_next
-        except ValueError:
-            return None
+        u = np.empty(nu)
+        for k, u_k, G_k, x_k, (p, r) in knots:
+            np.dot(G_k, x - x_k, out=u)
+            u += u_k
+            np.maximum(u, u_min, out=u)
+            np.minimum(u, u_max, out=u)
+            x_next, fx, fz = step(x, u, p, r)
+            moment = float(u[0]) - h * fx
+            if project and max(moment - toe * fz, heel * fz - moment, F_Z_MIN - fz) > limit:
+                feasible = self._project(k, x, u, fx, fz)
+                if feasible is None:
+                    # No torque keeps the foot flat here: this rollout breaks the
+                    # rows whatever follows, and the merit's penalty judges it.
+                    project = False
+                else:
+                    u[:] = feasible
+                    x_next, fx, fz = step(x, u, p, r)
+            us[k] = u
+            force[k, 0], force[k, 1] = fx, fz
+            x = xs[k + 1] = x_next
         if not np.abs(xs).max() < _DIVERGED:
             return None
         return xs, us, force
 
-    def _project(self, k: int, x: np.ndarray, u: np.ndarray, f: np.ndarray) -> np.ndarray | None:
+    def _project(
+        self, k: int, x: np.ndarray, u: np.ndarray, fx: float, fz: float
+    ) -> np.ndarray | None:
         """Torques nearest u (Q_uu metric of knot k) meeting the box and the foot rows at x.
 
-        The ankle force is affine in u with a slope that depends on the angles
-        alone (``Robot.ankle_force_control_jacobian``), so the rows are exact.
-        None when no torques meet them.
+        The ankle force (fx, fz) [N] at (x, u) is affine in u with a slope that
+        depends on the angles alone (``Robot.ankle_force_control_jacobian``), so
+        the rows are exact. None when no torques meet them.
         """
         nu = self.nu
         D = self.pb.robot.ankle_force_control_jacobian(x[: self.pb.robot.nq])
         rows = self.pb.foot_jacobians(np.zeros((2, 0)), D)[1]
-        c = self.foot_rows(u[None], f[None])[0]
+        c = self.foot_rows(u[None], np.array([[fx, fz]]))[0]
         A = np.vstack((self.box, rows))
         b = np.concatenate((self.pb.u_max - u, self.pb.u_max + u, -c))
         worst = np.array([2 * nu + int(np.argmax(c))])  # the likely working set
         sol = solve_small_qp(self.Huu[k], self.Huu_inv[k], np.zeros(nu), A, b, worst)
         return None if sol is None else np.clip(u + sol.x, -self.pb.u_max, self.pb.u_max)
 
-    def linearise(self, second_order: bool = False) -> None:
+    @property
+    def second_order_fresh(self) -> bool:
+        """Whether J2 and force_zz were computed at the current nominal."""
+        return self.second_at is not None and np.array_equal(self.second_at, self.xs)
+
+    def linearise(self, second_order: bool = False, reuse: bool = False) -> None:
         """Dynamics and ankle-force Jacobians along the nominal, one robot call for both.
 
         With ``second_order``, also the second derivatives (N, nx|2, nz, nz) by
-        forward differences in x of the analytic Jacobians (step ``_FD_STEP``).
+        forward differences in x of the analytic Jacobians (step ``_FD_STEP``);
+        with ``reuse`` as well, those of an earlier call are kept while the
+        nominal lies within ``DdpSettings.reuse`` of where they were computed.
         """
         pb, robot, nx, N = self.pb, self.pb.robot, self.nx, self.N
         self.second_order = second_order
-        d = robot.trajectory_derivatives(self.xs[:N], self.us, pb.push)
-        self.J[:, :, :nx] = d.fx
-        self.J[:, :, nx:] = d.fu
+        xs = self.xs[:N]
+        if (
+            second_order
+            and reuse
+            and self.second_at is not None
+            and float(np.abs(self.xs - self.second_at).max()) <= self.s.reuse
+        ):
+            second_order = False  # J2 and force_zz stay; only the first derivatives
+        if second_order:
+            self.second_at = self.xs.copy()
+            # One robot call for the nominal and its nx perturbations (block j + 1 moves
+            # x_j by _FD_STEP): the dynamics and the ankle force are affine in u, so the
+            # u-u blocks vanish and the u-x blocks are the x-u ones transposed.
+            xs = np.tile(xs, (1 + nx, 1))
+            for j in range(nx):
+                xs[(j + 1) * N : (j + 2) * N, j] += _FD_STEP
+            reps = (1 + nx, 1)
+            d = robot.trajectory_derivatives(xs, np.tile(self.us, reps), np.tile(pb.push, reps))
+        else:
+            d = robot.trajectory_derivatives(xs, self.us, pb.push)
+        self.J[:, :, :nx] = d.fx[:N]
+        self.J[:, :, nx:] = d.fu[:N]
         self.Ja[:, 1:, 1:] = self.J
-        self.force[:] = d.force
-        self.force_z[:, :, :nx] = d.force_x
-        self.force_z[:, :, nx:] = d.force_u
+        self.force[:] = d.force[:N]
+        self.force_z[:, :, :nx] = d.force_x[:N]
+        self.force_z[:, :, nx:] = d.force_u[:N]
         if not second_order:
             return
-        # The dynamics and the ankle force are affine in u: the u-u blocks vanish and
-        # the u-x blocks are the x-u ones transposed, so only x is perturbed.
         for j in range(nx):
-            xs = self.xs[:N].copy()
-            xs[:, j] += _FD_STEP
-            dj = robot.trajectory_derivatives(xs, self.us, pb.push)
-            self.J2[:, :, :nx, j] = (dj.fx - d.fx) / _FD_STEP
-            self.J2[:, :, nx:, j] = (dj.fu - d.fu) / _FD_STEP
-            self.force_zz[:, :, :nx, j] = (dj.force_x - d.force_x) / _FD_STEP
-            self.force_zz[:, :, nx:, j] = (dj.force_u - d.force_u) / _FD_STEP
+            block = slice((j + 1) * N, (j + 2) * N)
+            self.J2[:, :, :nx, j] = (d.fx[block] - d.fx[:N]) / _FD_STEP
+            self.J2[:, :, nx:, j] = (d.fu[block] - d.fu[:N]) / _FD_STEP
+            self.force_zz[:, :, :nx, j] = (d.force_x[block] - d.force_x[:N]) / _FD_STEP
+            self.force_zz[:, :, nx:, j] = (d.force_u[block] - d.force_u[:N]) / _FD_STEP
         for second in (self.J2, self.force_zz):
             xx = second[:, :, :nx, :nx]
             xx[:] = 0.5 * (xx + xx.transpose(0, 1, 3, 2))
@@ -405,7 +475,6 @@ class _Ddp:
             _NotPositiveDefiniteError: Q_uu + reg I is not positive definite or not finite.
         """
         nx, nu = self.nx, self.nu
-        ix = 1 + nx
         u_max = self.pb.u_max
         c = self.foot_rows(self.us, self.force)
         cz = self.foot_jacobian()
@@ -419,129 +488,317 @@ class _Ddp:
             "kiu,ki,kiv->kuv", cz[:, :, nx:], held, cz[:, :, nx:]
         )
         self.lam_foot[:] = 0.0
-        Va = np.empty((ix, ix))
+        Va = np.empty((1 + nx, 1 + nx))
         Va[0, 0] = 0.0
         Va[1:, 0] = Va[0, 1:] = Vx
         Va[1:, 1:] = Vxx
-        S = np.zeros((1 + self.nz, ix))
-        S[:ix, :ix] = np.eye(ix)
-        Qa_all = np.empty_like(self.La)
-        Y_all = np.empty((self.N, nu, ix))
-        # Per-knot views, taken once (indexing costs as much as a 5x5 product here).
-        knots = zip(
-            range(self.N - 1, -1, -1),
-            self.La[::-1],
-            self.Ja[::-1],
-            self.Ja.transpose(0, 2, 1)[::-1],
-            H_add[::-1],
-            A[::-1],
-            b[::-1],
-            strict=True,
+        J2 = self.J2.reshape(self.N, nx, self.nz * self.nz) if self.second_order else self._no_J2
+        code, k = _backward_kernel(
+            self.La,
+            self.Ja,
+            J2,
+            H_add,
+            np.ascontiguousarray(A),
+            b,
+            np.ascontiguousarray(cz[:, :, :nx]),
+            Va,
+            2 * nu,
+            self.working_sets,
+            self.working_size,
+            self.kff,
+            self.G,
+            self.Qu,
+            self.Quu,
+            self.lam_foot,
         )
-        S_T = S.T
-        nz = self.nz
-        J2 = self.J2.reshape(self.N, self.nx, nz * nz) if self.second_order else None
-        for k, La, Ja, Ja_T, H_k, A_k, b_k in knots:
-            Qa = La + Ja_T @ Va @ Ja
-            if J2 is not None:
-                Qa[1:, 1:] += (Va[1:, 0] @ J2[k]).reshape(nz, nz)
-            H = Qa[ix:, ix:] + H_k
-            H_inv = _inv_pd(H, k)
-            Y = H_inv @ Qa[ix:, :ix]
-            Y *= -1.0
-            if not (A_k @ Y[:, 0] <= b_k).all():
-                Y = self._constrained_law(k, H, H_inv, Qa[ix:, 0], Y, A_k, b_k, cz[k, :, :nx])
-            S[ix:] = Y
-            # S'Qa S is symmetric to rounding: the recursion keeps Va symmetric.
-            Va = S_T @ Qa @ S
-            Qa_all[k] = Qa
-            Y_all[k] = Y
-        self.kff[:] = Y_all[:, :, 0]
-        self.G[:] = Y_all[:, :, 1:]
-        self.Qu[:] = Qa_all[:, ix:, 0]
-        self.Quu[:] = Qa_all[:, ix:, ix:]
+        if code:
+            raise _NotPositiveDefiniteError(_BACKWARD_FAILURES[code].format(k=k))
         self.Huu[:] = self.Quu + H_add
         self.Huu_inv[:] = np.linalg.inv(self.Huu)
         dV1 = float(np.einsum("ki,ki->", self.kff, self.Qu))
         dV2 = 0.5 * float(np.einsum("ki,kij,kj->", self.kff, self.Quu, self.kff))
-        if not (math.isfinite(dV1) and math.isfinite(dV2) and np.all(np.isfinite(Va))):
+        if not (math.isfinite(dV1) and math.isfinite(dV2)):
             raise _NotPositiveDefiniteError("non-finite value in the backward pass")
         return dV1, dV2
 
-    def _constrained_law(
-        self,
-        k: int,
-        H: np.ndarray,
-        H_inv: np.ndarray,
-        Qu: np.ndarray,
-        free: np.ndarray,
-        A: np.ndarray,
-        b: np.ndarray,
-        c_x: np.ndarray,
-    ) -> np.ndarray:
-        """The knot's control QP and its working-set gains: Y = [k | G] (nu, 1 + nx).
 
-        Args:
-            k: Knot. H, H_inv: (nu, nu) regularised Q_uu and its inverse.
-            Qu: (nu,) gradient. free: (nu, 1 + nx) the unconstrained law.
-            A: (2 nu + 3, nu) rows over du (box, then foot). b: (2 nu + 3,) bounds.
-            c_x: (3, nx) the foot rows' state Jacobian (they move with dx).
-
-        When the foot rows cannot be met together with the box at this
-        linearisation (an infeasible problem, or far from a solution), the box
-        alone is kept and the merit's penalty pulls the rows back.
-        """
-        nx, nu = self.nx, self.nu
-        n_box = 2 * nu
-        rhs = np.zeros((A.shape[0], 1 + nx))
-        rhs[:, 0] = b
-        rhs[n_box:, 1:] = -c_x
-        sol = solve_small_qp(H, H_inv, Qu, A, b, self.working_sets[k])
-        if sol is None:
-            A, rhs = A[:n_box], rhs[:n_box]
-            sol = solve_small_qp(H, H_inv, Qu, A, rhs[:, 0])
-        if sol is None:
-            raise _NotPositiveDefiniteError(f"the torque-box QP failed at knot {k}")
-        self.working_sets[k] = sol.active
-        Y = active_set_law(H_inv, A, free, rhs, sol.active)
-        Y[:, 0] = sol.x
-        for row, lam in zip(sol.active.tolist(), sol.lam.tolist(), strict=True):
-            if row < n_box:
-                Y[row % nu, 1:] = 0.0
-            else:
-                self.lam_foot[k, row - n_box] = lam
-        return Y
+_BACKWARD_FAILURES = {
+    1: "Q_uu not positive definite at knot {k}",
+    2: "the torque-box QP failed at knot {k}",
+    3: "the active rows of the knot QP are dependent at knot {k}",
+    4: "non-finite value in the backward pass",
+}
+"""Messages of the nonzero codes :func:`_backward_kernel` returns."""
 
 
-def _inv_pd(A: np.ndarray, k: int) -> np.ndarray:
-    """Inverse of a small symmetric A, raising unless A is positive definite.
+@numba.njit(cache=True)
+def _inv_pd(A: np.ndarray, out: np.ndarray) -> bool:
+    """Inverse of a small symmetric A into out; False unless A is positive definite.
 
-    Closed form for 1x1 and 2x2 (the hot loop's sizes), Cholesky otherwise.
-
-    Raises:
-        _NotPositiveDefiniteError: A is not positive definite (or not finite) at knot k.
+    Closed form for 1x1 and 2x2 (the DDP's sizes), Cholesky otherwise.
     """
     n = A.shape[0]
-    if n == 2:
-        (a, b), (_, c) = A.tolist()
-        det = a * c - b * b
-        if not (a > 0.0 and det > 1e-14 * a * c):
-            raise _NotPositiveDefiniteError(f"Q_uu not positive definite at knot {k}")
-        return np.array([[c / det, -b / det], [-b / det, a / det]])
     if n == 1:
         if not A[0, 0] > 0.0:
-            raise _NotPositiveDefiniteError(f"Q_uu not positive definite at knot {k}")
-        return 1.0 / A
-    try:
-        L_inv = np.linalg.inv(np.linalg.cholesky(A))
-    except np.linalg.LinAlgError as err:
-        raise _NotPositiveDefiniteError(f"Q_uu not positive definite at knot {k}") from err
-    return L_inv.T @ L_inv
+            return False
+        out[0, 0] = 1.0 / A[0, 0]
+        return True
+    if n == 2:
+        a, b, c = A[0, 0], A[0, 1], A[1, 1]
+        det = a * c - b * b
+        if not (a > 0.0 and det > 1e-14 * a * c):
+            return False
+        out[0, 0], out[0, 1], out[1, 0], out[1, 1] = c / det, -b / det, -b / det, a / det
+        return True
+    # A = L L': L^-1 by forward substitution, then A^-1 = L^-T L^-1.
+    L = np.zeros((n, n))
+    for j in range(n):
+        d = A[j, j]
+        for t in range(j):
+            d -= L[j, t] * L[j, t]
+        if not d > 0.0:
+            return False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            acc = A[i, j]
+            for t in range(j):
+                acc -= L[i, t] * L[j, t]
+            L[i, j] = acc / L[j, j]
+    Li = np.zeros((n, n))
+    for j in range(n):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            acc = 0.0
+            for t in range(j, i):
+                acc -= L[i, t] * Li[t, j]
+            Li[i, j] = acc / L[i, i]
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for t in range(max(i, j), n):
+                acc += Li[t, i] * Li[t, j]
+            out[i, j] = acc
+    return True
+
+
+@numba.njit(cache=True)
+def _constrained_law(
+    k: int,
+    H: np.ndarray,
+    H_inv: np.ndarray,
+    Qa: np.ndarray,
+    Y: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    c_x: np.ndarray,
+    n_box: int,
+    working_sets: np.ndarray,
+    working_size: np.ndarray,
+    lam_foot: np.ndarray,
+) -> int:
+    """The knot's control QP and its working-set gains: Y = [k | G] (nu, 1 + nx), in place.
+
+    Args:
+        k: Knot. H, H_inv: (nu, nu) regularised Q_uu and its inverse.
+        Qa: (1 + nz, 1 + nz) the knot's augmented Q (gradient Q_u in its u rows).
+        Y: (nu, 1 + nx) the unconstrained law in, the constrained one out.
+        A: (N, 2 nu + 3, nu) rows over du (box, then foot). b: (N, 2 nu + 3) bounds.
+        c_x: (N, 3, nx) the foot rows' state Jacobian (they move with dx).
+        n_box: Number of box rows. working_sets (N, nu), working_size (N,): the
+            last working set of each knot, tried first and updated.
+        lam_foot: (N, 3) the foot rows' multipliers, set for the active ones.
+
+    Returns:
+        0, or 2 when no torques meet the box, 3 when the active rows are dependent.
+
+    When the foot rows cannot be met together with the box at this
+    linearisation (an infeasible problem, or far from a solution), the box
+    alone is kept and the merit's penalty pulls the rows back.
+    """
+    nu, ix = Y.shape
+    m = A.shape[1]
+    rhs = np.zeros((m, ix))
+    for i in range(m):
+        rhs[i, 0] = b[k, i]
+        if i >= n_box:
+            for j in range(1, ix):
+                rhs[i, j] = -c_x[k, i - n_box, j - 1]
+    g = Qa[ix:, 0].copy()
+    x = np.empty(nu)
+    active = np.empty(nu, dtype=np.intp)
+    lam = np.empty(nu)
+    rows = m
+    size = qp_kernel(H, H_inv, g, A[k], b[k], working_sets[k], working_size[k], x, active, lam)
+    if size < 0:
+        rows = n_box
+        size = qp_kernel(
+            H, H_inv, g, A[k, :n_box], b[k, :n_box], working_sets[k], 0, x, active, lam
+        )
+    if size < 0:
+        return 2
+    working_size[k] = size
+    working_sets[k, :size] = active[:size]
+    free = Y.copy()
+    if not law_kernel(H_inv, A[k, :rows], free, rhs[:rows], active, size, Y):
+        return 3
+    Y[:, 0] = x
+    for s in range(size):
+        row = active[s]
+        if row < n_box:
+            Y[row % nu, 1:] = 0.0
+        else:
+            lam_foot[k, row - n_box] = lam[s]
+    return 0
+
+
+@numba.njit(cache=True)
+def _backward_kernel(
+    La: np.ndarray,
+    Ja: np.ndarray,
+    J2: np.ndarray,
+    H_add: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    c_x: np.ndarray,
+    Va_N: np.ndarray,
+    n_box: int,
+    working_sets: np.ndarray,
+    working_size: np.ndarray,
+    kff: np.ndarray,
+    G: np.ndarray,
+    Qu: np.ndarray,
+    Quu: np.ndarray,
+    lam_foot: np.ndarray,
+) -> tuple[int, int]:
+    """The backward recursion of :meth:`_Ddp.backward`, knot N-1 down to 0.
+
+    Per knot (see the module docstring and :class:`_Ddp`): ``Qa = La + Ja' Va Ja``
+    (+ ``V_x . f_zz`` when J2 has knots), the free law ``-H^-1 Qa[u, :1+nx]`` with
+    ``H = Q_uu + H_add``, the knot QP where it breaks a row, ``Va = S' Qa S``.
+
+    Args:
+        La: (N, 1+nz, 1+nz). Ja: (N, 1+nx, 1+nz). J2: (N, nx, nz nz), or no knots
+            for the Gauss-Newton expansion. H_add: (N, nu, nu). A, b, c_x: the
+            rows (see :func:`_constrained_law`). Va_N: (1+nx, 1+nx) terminal value.
+        n_box: Box rows. working_sets, working_size: see :func:`_constrained_law`.
+        kff (N, nu), G (N, nu, nx), Qu (N, nu), Quu (N, nu, nu), lam_foot (N, 3): out.
+
+    Returns:
+        (code, knot): code 0 when done, else a key of ``_BACKWARD_FAILURES``.
+    """
+    N, nza = La.shape[0], La.shape[1]
+    ix = Ja.shape[1]
+    nx, nu, nz = ix - 1, nza - ix, nza - 1
+    m = A.shape[1]
+    second = J2.shape[0] > 0
+    Va = Va_N.copy()
+    T = np.empty((ix, nza))
+    Qa = np.empty((nza, nza))
+    QS = np.empty((nza, ix))
+    H = np.empty((nu, nu))
+    H_inv = np.empty((nu, nu))
+    Y = np.empty((nu, ix))
+    for k in range(N - 1, -1, -1):
+        for i in range(ix):
+            for j in range(nza):
+                acc = 0.0
+                for t in range(ix):
+                    acc += Va[i, t] * Ja[k, t, j]
+                T[i, j] = acc
+        for i in range(nza):
+            for j in range(nza):
+                acc = La[k, i, j]
+                for t in range(ix):
+                    acc += Ja[k, t, i] * T[t, j]
+                Qa[i, j] = acc
+        if second:
+            for i in range(nz):
+                for j in range(nz):
+                    acc = 0.0
+                    for t in range(nx):
+                        acc += Va[1 + t, 0] * J2[k, t, i * nz + j]
+                    Qa[1 + i, 1 + j] += acc
+        for i in range(nu):
+            for j in range(nu):
+                H[i, j] = Qa[ix + i, ix + j] + H_add[k, i, j]
+        if not _inv_pd(H, H_inv):
+            return 1, k
+        for i in range(nu):
+            for j in range(ix):
+                acc = 0.0
+                for t in range(nu):
+                    acc -= H_inv[i, t] * Qa[ix + t, j]
+                Y[i, j] = acc
+        inside = True
+        for i in range(m):
+            acc = 0.0
+            for j in range(nu):
+                acc += A[k, i, j] * Y[j, 0]
+            if not acc <= b[k, i]:
+                inside = False
+                break
+        if not inside:
+            code = _constrained_law(
+                k, H, H_inv, Qa, Y, A, b, c_x, n_box, working_sets, working_size, lam_foot
+            )
+            if code:
+                return code, k
+        # Va = S' Qa S with S = [I; Y]: symmetric to rounding, so the recursion keeps it so.
+        for i in range(nza):
+            for j in range(ix):
+                acc = Qa[i, j]
+                for t in range(nu):
+                    acc += Qa[i, ix + t] * Y[t, j]
+                QS[i, j] = acc
+        for i in range(ix):
+            for j in range(ix):
+                acc = QS[i, j]
+                for t in range(nu):
+                    acc += Y[t, i] * QS[ix + t, j]
+                Va[i, j] = acc
+        for i in range(nu):
+            kff[k, i] = Y[i, 0]
+            Qu[k, i] = Qa[ix + i, 0]
+            for j in range(nx):
+                G[k, i, j] = Y[i, 1 + j]
+            for j in range(nu):
+                Quu[k, i, j] = Qa[ix + i, ix + j]
+    for i in range(ix):
+        for j in range(ix):
+            if not math.isfinite(Va[i, j]):
+                return 4, 0
+    return 0, 0
 
 
 def _phr(g: np.ndarray, lam: np.ndarray, mu: float) -> float:
     """Sum of the PHR augmented-Lagrangian terms of rows g <= 0."""
     return float(((np.maximum(lam + mu * g, 0.0) ** 2 - lam**2) / (2.0 * mu)).sum())
+
+
+def policy_rollout(
+    problem: Problem, xs: np.ndarray, us: np.ndarray, K: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A trajectory's neighbouring-optimal control (eq. 4) run on another problem.
+
+    ``u = us[k] - K[k] (x - xs[k])`` from the problem's x0 under its push, clipped
+    to the torque box and, where the foot rows of the problem then fail at the
+    rolled-out state, moved to the nearest torques (Euclidean norm) meeting them,
+    as the DDP's forward pass does; after a knot where no torque meets them, only
+    clipped.
+
+    Args:
+        problem: The problem to run on (x0, push, limits).
+        xs: (N+1, nx) states [rad, rad/s]. us: (N, nu) torques [N m].
+        K: (N, nu, nx) gains.
+
+    Returns:
+        (xs, us, force): the states (N+1, nx), torques (N, nu) and ankle forces
+        (N, 2) [N] of the rollout; None when it diverges.
+    """
+    ddp = _Ddp(problem, DdpSettings())
+    ddp.xs[:], ddp.us[:], ddp.G[:] = xs, us, -np.asarray(K)
+    ddp.kff[:] = 0.0
+    return ddp.rollout(0.0)
 
 
 def _check_initial(
@@ -657,9 +914,11 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
     exact = s.switch >= math.inf
     for outer in range(s.max_outer):
         converged = False
+        fresh = False
         while iterations < max_iter:
             iterations += 1
-            ddp.linearise(second_order=exact)
+            ddp.linearise(second_order=exact, reuse=not fresh)
+            fresh = False
             step = _iteration(ddp, merit, tol)
             if step is None:
                 return (
@@ -671,6 +930,9 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
             merit, expected = step
             scale = 1.0 + abs(merit)
             if expected <= tol * scale and exact:
+                if not ddp.second_order_fresh:
+                    fresh = True  # one more pass, with the gains of this very nominal
+                    continue
                 converged = True
                 break
             if expected <= s.inner_tol * scale:
