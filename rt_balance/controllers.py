@@ -2,7 +2,7 @@
 
 Every controller does, at step k (the timing of :mod:`rt_balance.plant`)::
 
-    z(k) --> estimate (x_hat, p_hat, r_hat)      EKF with u(k-1), or the truth
+    z(k) --> estimate (x_hat, p_hat, r_hat)      estimator with u(k-1), or the truth
          --> u_des                                the controller's law
          --> u(k) = TorqueQP(u_des at the estimate)   always finite, inside the limits
 
@@ -149,7 +149,10 @@ class _Base:
         use_truth: Take the state and push from the truth passed to :meth:`step`
             instead of estimating them with the EKF.
         estimator: An estimator with ``reset()`` and ``step(u_prev, z)`` (default:
-            :class:`rt_balance.estimator.Ekf` with the paper's S and T).
+            :class:`rt_balance.push_imm.PushImm`, the EKF of section V.B run as a
+            bank over push locations with an RK4 prediction; the paper's single
+            EKF, :class:`rt_balance.estimator.Ekf`, falls at the onset of the
+            paper's pushes, see the README).
         qp: The torque QP (default: :class:`TorqueQP` of the robot).
     """
 
@@ -166,9 +169,9 @@ class _Base:
         self.robot = robot
         self.use_truth = bool(use_truth)
         if not self.use_truth and estimator is None:
-            from rt_balance.estimator import Ekf
+            from rt_balance.push_imm import PushImm
 
-            estimator = Ekf(robot)
+            estimator = PushImm(robot)
         self.estimator = estimator
         self.qp = qp or TorqueQP(robot)
         self.nz = robot.nq + 2
@@ -317,7 +320,9 @@ class BalanceController(_Base):
       with the push; the blend follows it to first order between the library's
       pushes, where the nearest trajectory is off by its whole distance (Fig. 17:
       over the r = 0.353 m grid with the true state the mean excess over the
-      optimal cost falls from about +290 % to a few per cent).
+      optimal controller's cost falls from +289 % to +3.4 %, the worst from
+      +2139 % to +12 %). Where two neighbours lie too far apart to blend the
+      library switches between them as the paper does.
     * ``"nearest"``: the paper's V.A, the trajectory of the control region holding
       ``(p_hat, r_hat)`` and its closest knot
       (:meth:`rt_balance.library.store.TrajectoryLibrary.lookup`).

@@ -17,7 +17,7 @@ from rt_balance.controllers import (
 from rt_balance.cost import Cost, lqr
 from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.loop import quiet_gc, run
-from rt_balance.plant import PushProfile, SimulatedRobot
+from rt_balance.plant import PushProfile, SimulatedRobot, Truth
 from rt_balance.trajopt.problem import F_Z_MIN
 
 ROBOT = rb.Robot.paper()
@@ -126,6 +126,31 @@ def test_blend_law_applies_eq_7_on_the_blend_of_the_two_pushes_around(small_libr
     nearest.step(sim.reset(), sim.truth)
     assert np.allclose(nearest.last.u_des, u2[0])
     assert not np.allclose(nearest.last.u_des, 0.25 * u1[0] + 0.75 * u2[0], atol=0.1)
+
+
+def test_blend_law_keeps_the_next_knot_of_the_blend_when_the_state_lags(small_library):
+    """Knot continuity on the blend: a robot at half the blend's pace (the state of knot
+    k // 2 at step k) gets the next knot of the blend while it is near enough."""
+    ctrl = BalanceController(ROBOT, small_library, use_truth=True)
+    (x1, u1, K1), (x2, u2, K2) = small_library.trajectory(1), small_library.trajectory(2)
+    blend = [0.25 * a + 0.75 * b for a, b in ((x1, x2), (u1, u2), (K1, K2))]
+    weights = np.array([1.0, 1.0, 0.1, 0.1])
+    z = np.array([0.0, 0.0, -15.0, ROBOT.total_mass * ROBOT.g])
+    followed, last = 0, -1
+    for k in range(80):
+        x = blend[0][k // 2] + 1e-3 * np.array([1.0, -1.0, 2.0, 3.0])
+        ctrl.step(z, Truth(x, 15.0, HEAD))
+        info = ctrl.last
+        closest = small_library.lookup_blended(x, 15.0, HEAD).knot
+        d_next = weights @ (blend[0][last + 1] - x) ** 2 if last >= 0 else math.inf
+        d_closest = weights @ (blend[0][closest] - x) ** 2
+        expected = last + 1 if d_next <= 4.0 * d_closest + 1e-4 else closest
+        assert info.knot == expected
+        followed += expected != closest
+        x_bar, u_bar, K_bar = (b[expected] for b in blend)
+        assert np.allclose(info.u_des, u_bar - K_bar @ (x - x_bar))
+        last = info.knot
+    assert followed > 10
 
 
 def test_an_unknown_law_is_refused(small_library):
@@ -297,7 +322,8 @@ def fig17_excess(library, pushes):
     """Excess total cost over the optimal controller's, per law, for constant torso pushes.
 
     The true state, 3 s (the optimal controller's 300-knot horizon) from standing,
-    costs as in the report (eq. 1 plus the terminal LQR value).
+    costs as in the report (eq. 1 plus the terminal LQR value). Pushes where the
+    optimal controller falls are left out, as in the report.
     """
     from rt_balance.experiments import simulate
 
@@ -305,7 +331,8 @@ def fig17_excess(library, pushes):
     for p in pushes:
         push = PushProfile.constant(p, FIG17_R)
         best = simulate(ROBOT, OptimalController(ROBOT, horizon=300), push, 3.0, seed=0).cost
-        assert math.isfinite(best), f"the optimal controller fell at {p} N"
+        if not math.isfinite(best):
+            continue
         for law, values in excess.items():
             ctrl = BalanceController(ROBOT, library, use_truth=True, law=law)
             values.append(simulate(ROBOT, ctrl, push, 3.0, seed=0).cost / best - 1.0)
@@ -317,6 +344,7 @@ def test_blend_law_costs_near_the_optimal_between_library_pushes(default_library
     blend within 15 % of the optimal cost (+12 % here), the nearest trajectory (+58 %)
     worse by 10 points. (The whole grid: the slow test below.)"""
     excess = fig17_excess(default_library, (59.0 * 4 / 6,))
+    assert excess["blend"].size == 1
     assert np.all(excess["blend"] < 0.15), excess
     assert np.all(excess["nearest"] > excess["blend"] + 0.10), excess
 
@@ -325,10 +353,11 @@ def test_blend_law_costs_near_the_optimal_between_library_pushes(default_library
 def test_blend_law_meets_the_fig17_goals_with_the_true_state(default_library):
     """Issue 7's goals over the Fig. 17 grid at 0.353 m (six pushes a direction up to 59 N
     forward and 40 N back, about 0.97 of the recoverable limits), where the optimal
-    controller stands: mean excess within 5 %, worst within 20 %."""
-    forward = [59.0 * (i + 1) / 6 for i in range(5)]  # the optimal controller falls at 59 N
-    backward = [-40.0 * (i + 1) / 6 for i in range(6)]
-    excess = fig17_excess(default_library, forward + backward)
+    controller stands: mean excess within 5 %, worst within 20 % (+3.2 % and +11.8 %
+    here; the nearest trajectory +266 % and +2139 %)."""
+    pushes = [59.0 * (i + 1) / 6 for i in range(6)] + [-40.0 * (i + 1) / 6 for i in range(6)]
+    excess = fig17_excess(default_library, pushes)
+    assert excess["blend"].size >= 10
     assert excess["blend"].mean() <= 0.05 and excess["blend"].max() <= 0.20, excess
     assert excess["nearest"].mean() > 1.0, excess
 
@@ -340,13 +369,15 @@ TRUTH_CHECKS = {
         PushProfile.sequence((15.0, 45.0, 25.0), HEAD, hold=2.0),
         800,
     ),
-    "60 N constant at the head": (PushProfile.constant(60.0, HEAD), 500),
+    "58 N constant at the head": (PushProfile.constant(58.0, HEAD), 500),
     "-38 N constant at the head": (PushProfile.constant(-38.0, HEAD), 500),
 }
 
 
 @pytest.mark.parametrize("name", TRUTH_CHECKS)
 def test_blend_law_with_the_true_state_holds_the_papers_pushes(default_library, name):
+    """Section VI's scenarios and constant head pushes near the held limits. (60 N held
+    too until the torque QP's joint-stop rows, 0ccc4a9; since, both laws fall there.)"""
     push, steps = TRUTH_CHECKS[name]
     sim = SimulatedRobot(ROBOT, push, seed=0)
     ctrl = BalanceController(ROBOT, default_library, use_truth=True)
