@@ -143,6 +143,16 @@ def test_blend_at_a_library_push_is_that_trajectory(robot):
     np.testing.assert_array_equal(got.u_bar, plain.u_bar)
 
 
+def test_blended_lookup_of_a_non_finite_push_is_a_library_knot(robot):
+    """Beyond the row: its last (first) push; no push at all (nan): some trajectory's knot."""
+    lib = unchecked(synthetic(robot))
+    x = np.array([0.01, 0.1, -0.2, 0.3])
+    for p, traj in ((np.inf, 13), (-np.inf, 7), (np.nan, None)):
+        got = lib.lookup_blended(x, p, 0.3)
+        assert got.pair == (got.traj, got.traj) and traj in (None, got.traj)
+        assert np.all(np.isfinite(got.u_bar)) and np.all(np.isfinite(got.K_bar))
+
+
 def test_blended_knot_clips_each_trajectory_to_its_end(robot):
     rng = np.random.default_rng(3)
     trajs = [

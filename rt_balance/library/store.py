@@ -57,6 +57,7 @@ import hashlib
 import itertools
 import json
 import logging
+import math
 import os
 import zipfile
 from collections.abc import Callable, Sequence
@@ -572,7 +573,8 @@ class TrajectoryLibrary:
         if seg.split is not None:
             w = 0.0 if p_hat < seg.split else 1.0
         else:
-            w = float(min(max((p_hat - p_a) / (p_b - p_a), 0.0), 1.0)) if p_b > p_a else 0.0
+            w = float((p_hat - p_a) / (p_b - p_a)) if p_b > p_a else 0.0
+            w = 0.0 if math.isnan(w) else min(max(w, 0.0), 1.0)
         y = (x_hat * self._sqrt_w).tolist()
         dist = seg.table @ [1.0, w, w * w, *y, *[w * v for v in y]]
         k = int(dist.argmin())
