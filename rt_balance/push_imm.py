@@ -41,13 +41,16 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   within 3 N after 20 ms. ``P0`` says the robot starts at rest (3 mrad,
   0.01 rad/s). The force rows get a linearisation allowance of 0.05 N.
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
-  squared exceeds ``onset_nis`` (the 0.9999 chi-square quantile by default) the
-  update is redone with the push variance of every mode inflated by
-  ``onset_std^2``. The mode probabilities are kept: a change of the push size
-  says nothing about its location, and reopening them let a mode far from the
-  truth win one step with a wild push (133 N at r = 0.435 m for a 50 N head
-  push, and the foot tilted). A push starting is found in that step instead of
-  being crept up to at 1 N per step, or gated and the filter re-initialised.
+  squared exceeds the ``onset_probability`` chi-square quantile, or a
+  component would fail the gate, the update is redone with the push variance
+  of every mode inflated by ``onset_std^2`` (the gate alone rejected the force
+  of a push that grew past what an over-confident mixture expected: the 50 N
+  head push was held at 42 N with the force gated). The mode probabilities
+  are kept: a change of the push size says nothing about its location, and
+  reopening them let a mode far from the truth win one step with a wild push
+  (133 N at r = 0.435 m for a 50 N head push, and the foot tilted). A push
+  starting is found in that step instead of being crept up to at 1 N per
+  step, or gated and the filter re-initialised.
 
 Measured with the library controller on the true state driving the plant
 and this filter riding along (paper noise, seeds 0-2): after a push changes,
@@ -306,21 +309,17 @@ class PushImm:
             preds.append((y, P, H, np.where(usable, e, 0.0)))
         idx = np.flatnonzero(usable)
         best = min(_nis(P, H, self.T, e, idx) for _, P, H, e in preds) if idx.size else 0.0
-        if best > self._onset:
-            # An onset: the push jumped. Open its variance in every mode.
+        gated_mask = self._gate(c, preds, usable)
+        if best > self._onset or gated_mask.any():
+            # An onset: the push jumped. Open its variance in every mode. (A gate
+            # alone rejected the ankle force of a push that grew past what an
+            # over-confident mode expected, and the push was never found: the
+            # 50 N head push held at 42 N with the force gated.)
             self.onsets += 1
-            logger.debug("push onset: best mode NIS %.1f", best)
+            logger.debug("push onset: best mode NIS %.1f, %d gated", best, gated_mask.sum())
             for _, P, _, _ in preds:
                 P[nx, nx] += self.settings.onset_std**2
-        # Per-component gate on the mode-combined innovation covariance.
-        gated_mask = np.zeros(self.nz, dtype=bool)
-        if idx.size:
-            e_mix = sum(m * e for m, (_, _, _, e) in zip(c, preds, strict=True))
-            s_mix = sum(
-                m * (np.einsum("ij,jk,ik->i", H, P, H) + self.T.diagonal() + (e - e_mix) ** 2)
-                for m, (_, P, H, e) in zip(c, preds, strict=True)
-            )
-            gated_mask = usable & (e_mix * e_mix > self._gate1 * s_mix)
+            gated_mask = self._gate(c, preds, usable)
         used = usable & ~gated_mask
         self._rejected = np.where(gated_mask, self._rejected + 1, 0)
         gated = int(gated_mask.sum())
@@ -355,6 +354,27 @@ class PushImm:
             self._q_good = z[:nq].copy()
         e_out = sum(m * e for m, (_, _, _, e) in zip(self._mu, preds, strict=True))
         return float(nis_out), np.asarray(e_out), used, gated
+
+    def _gate(
+        self,
+        c: np.ndarray,
+        preds: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+        usable: np.ndarray,
+    ) -> np.ndarray:
+        """(nz,) bool, the usable components whose mode-combined innovation fails the gate.
+
+        Each component alone, ``e_mix_i^2 > gate1 s_mix_i`` with the mixture's
+        innovation ``e_mix = sum_j c_j e_j`` and variance ``s_mix = sum_j c_j
+        (H_j P_j H_j' + T + (e_j - e_mix)^2)_ii`` (c: the predicted mode probabilities).
+        """
+        if not usable.any():
+            return np.zeros(self.nz, dtype=bool)
+        e_mix = sum(m * e for m, (_, _, _, e) in zip(c, preds, strict=True))
+        s_mix = sum(
+            m * (np.einsum("ij,jk,ik->i", H, P, H) + self.T.diagonal() + (e - e_mix) ** 2)
+            for m, (_, P, H, e) in zip(c, preds, strict=True)
+        )
+        return usable & (e_mix * e_mix > self._gate1 * s_mix)
 
     def _diverged(self, result: tuple[float, np.ndarray, np.ndarray, int]) -> str | None:
         if self._rejected.max() >= self.settings.reinit_after:

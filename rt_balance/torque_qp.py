@@ -303,9 +303,10 @@ class TorqueQP:
             (False: proxsuite solves whenever a limit is active).
         brake: Deceleration [rad/s^2] the joint rows count on to stop a joint
             before its limit, or None for no joint rows (their rows are then
-            ``0 <= 1``). The default 15 rad/s^2 lets the hip brake from the
-            5 rad/s of the 42 N recovery within 0.8 rad, and is a tenth of
-            what its torque limit gives the torso alone.
+            ``0 <= 1``). The default 30 rad/s^2 is a third of what the hip's
+            torque limit gives the torso alone; 15 already kept the library's
+            60 N recovery from the hip bend it needs (the ankle then left its
+            range), 30 and 60 hold every push of tests/test_controllers.py.
         joint_margin: Distance [rad] the joint rows keep from each joint limit.
 
     Attributes:
@@ -325,7 +326,7 @@ class TorqueQP:
         max_iter: int = 50,
         end_rows: bool = True,
         one_row: bool = True,
-        brake: float | None = 15.0,
+        brake: float | None = 30.0,
         joint_margin: float = 0.01,
     ) -> None:
         if not 0.0 <= cop_margin < 0.5 * min(robot.foot.toe, -robot.foot.heel):

@@ -70,7 +70,7 @@ def stopping_speed(room, brake, T):
     return lo
 
 
-def stop_rows(x, p, r, u_prev, brake=15.0, margin=0.01):
+def stop_rows(x, p, r, u_prev, brake=30.0, margin=0.01):
     """Joint rows G u <= h: accelerations from Robot.acceleration at unit torques (affine in u)."""
     nq, nu, T = ROBOT.nq, ROBOT.nu, ROBOT.T
     a0 = ROBOT.acceleration(x, np.zeros(nu), p, r)
@@ -324,7 +324,7 @@ def test_a_single_active_row_skips_proxsuite():
     check_limits(res.u, x, 0.0, ROBOT.head)
 
 
-@pytest.mark.parametrize("hip, speed", [(-1.6, -4.2), (-1.8, -3.5), (-1.9, -3.0)])
+@pytest.mark.parametrize("hip, speed", [(-1.5, -6.5), (-1.8, -5.0), (-2.0, -3.5)])
 def test_joint_rows_brake_a_hip_heading_for_its_flexion_limit(hip, speed):
     """A hip flexing fast near its limit gets the extension torque that lets it stop in time."""
     x = np.array([0.05, hip, 0.2, speed])
@@ -334,10 +334,10 @@ def test_joint_rows_brake_a_hip_heading_for_its_flexion_limit(hip, speed):
     check_limits(res.u, x, 0.0, ROBOT.head)
     G, h = stop_rows(x, 0.0, ROBOT.head, zero)
     assert np.all(G @ res.u <= h + 1e-6)
-    # After the step the hip can still stop, braking at 15 rad/s^2, 0.01 rad short of its limit.
+    # After the step the hip can still stop, braking at 30 rad/s^2, 0.01 rad short of its limit.
     v_next = ROBOT.step(x, res.u)[3]
     q_next = ROBOT.step(x, res.u)[1]
-    assert v_next**2 <= 2 * 15.0 * (q_next - ROBOT.q_lower[1] - 0.01) + 1e-6
+    assert v_next**2 <= 2 * 30.0 * (q_next - ROBOT.q_lower[1] - 0.01) + 1e-6
     # Without the joint rows the same u_des is left alone and the hip cannot stop.
     free = TorqueQP(ROBOT, brake=None).solve(zero, x, 0.0, ROBOT.head, zero)
     assert np.allclose(free.u, zero) and not np.all(G @ free.u <= h + 1e-6)
