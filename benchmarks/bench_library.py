@@ -49,12 +49,12 @@ def main(runs: int = 20000, build: bool = False) -> None:
     zero = rng.uniform(-4, 4, size=runs)
     counter = iter(range(10**9))
 
-    def calls(lookup: Callable[..., object], p: np.ndarray) -> Callable[[], None]:
+    def calls(p: np.ndarray, blend: bool) -> Callable[[], None]:
         """One lookup per call, at the next random state and push of ``p`` [N] at the head."""
 
         def call() -> None:
             k = next(counter) % runs
-            lookup(states[k], p[k], 0.653)
+            library.lookup(states[k], p[k], 0.653, blend=blend)
 
         return call
 
@@ -64,16 +64,10 @@ def main(runs: int = 20000, build: bool = False) -> None:
         print(f"| {name} | {figure} | {goal} |")
     print()
     timings = [
-        ("lookup + closest state, pushed cells", measure(calls(library.lookup, pushes), runs)),
-        ("lookup + closest state, zero-push cell", measure(calls(library.lookup, zero), runs)),
-        (
-            "blended lookup + closest state, pushed cells",
-            measure(calls(library.lookup_blended, pushes), runs),
-        ),
-        (
-            "blended lookup + closest state, zero-push cell",
-            measure(calls(library.lookup_blended, zero), runs),
-        ),
+        ("lookup + closest state, pushed cells", measure(calls(pushes, False), runs)),
+        ("lookup + closest state, zero-push cell", measure(calls(zero, False), runs)),
+        ("blended lookup + closest state, pushed cells", measure(calls(pushes, True), runs)),
+        ("blended lookup + closest state, zero-push cell", measure(calls(zero, True), runs)),
     ]
     goals = {name: "<= 20 us" for name, _ in timings}
     print(table(timings, "us", goals))

@@ -315,7 +315,7 @@ class BalanceController(_Base):
     * ``"blend"`` (the default, beyond the paper): the library's two constant-push
       trajectories of the row around ``p_hat`` blended knot by knot with weight
       ``w = (p_hat - p_i) / (p_{i+1} - p_i)``
-      (:meth:`rt_balance.library.store.TrajectoryLibrary.lookup_blended`), then
+      (``TrajectoryLibrary.lookup(..., blend=True)``), then
       eq. (7) on the blend's closest knot. The optimal trajectory moves smoothly
       with the push; the blend follows it to first order between the library's
       pushes, where the nearest trajectory is off by its whole distance (Fig. 17:
@@ -340,7 +340,7 @@ class BalanceController(_Base):
 
     Args:
         robot: The model. library: A :class:`rt_balance.library.store.TrajectoryLibrary`
-            (``lookup`` / ``lookup_blended(x_hat, p_hat, r_hat)`` returning a
+            (``lookup(x_hat, p_hat, r_hat, blend=...)`` returning a
             :class:`rt_balance.library.store.Lookup`, and ``blended_knot(pair,
             weight, knot)`` returning ``knot, x, u, K``).
         use_truth: Use the true state and push instead of the EKF's.
@@ -370,7 +370,7 @@ class BalanceController(_Base):
             raise ValueError(f"law must be one of {', '.join(self.LAWS)}, not {law!r}.")
         self.library = library
         self.law = law
-        self._lookup = library.lookup_blended if law == "blend" else library.lookup
+        self._blend = law == "blend"
         self.continuity = continuity
         nq = robot.nq
         self._weights = [STATE_WEIGHTS_ANGLE] * nq + [STATE_WEIGHTS_VELOCITY] * (robot.nx - nq)
@@ -382,7 +382,7 @@ class BalanceController(_Base):
     def _law(
         self, x_hat: np.ndarray, p_hat: float, r_hat: float, truth: Truth | None
     ) -> tuple[np.ndarray, int, int, np.ndarray, np.ndarray]:
-        look = self._lookup(x_hat, p_hat, r_hat)
+        look = self.library.lookup(x_hat, p_hat, r_hat, blend=self._blend)
         traj, knot, pair = int(look.traj), int(look.knot), look.pair
         x_bar, u_bar, K_bar = look.x_bar, look.u_bar, look.K_bar
         if self.continuity is not None and pair == self._last[0]:

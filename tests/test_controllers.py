@@ -110,7 +110,7 @@ def test_blend_law_applies_eq_7_on_the_blend_of_the_two_pushes_around(small_libr
         truth = sim.truth
         u = ctrl.step(z, truth)
         info = ctrl.last
-        look = small_library.lookup_blended(truth.x, truth.p, truth.r)
+        look = small_library.lookup(truth.x, truth.p, truth.r, blend=True)
         assert look.pair == (1, 2) and look.weight == pytest.approx(0.75)
         assert info.traj == look.traj == 2
         assert info.knot == look.knot == k
@@ -141,7 +141,7 @@ def test_blend_law_keeps_the_next_knot_of_the_blend_when_the_state_lags(small_li
         x = blend[0][k // 2] + 1e-3 * np.array([1.0, -1.0, 2.0, 3.0])
         ctrl.step(z, Truth(x, 15.0, HEAD))
         info = ctrl.last
-        closest = small_library.lookup_blended(x, 15.0, HEAD).knot
+        closest = small_library.lookup(x, 15.0, HEAD, blend=True).knot
         d_next = weights @ (blend[0][last + 1] - x) ** 2 if last >= 0 else math.inf
         d_closest = weights @ (blend[0][closest] - x) ** 2
         expected = last + 1 if d_next <= 4.0 * d_closest + 1e-4 else closest

@@ -117,7 +117,7 @@ def test_blended_lookup_matches_brute_force(robot):
     for _ in range(300):
         x = rng.normal(size=4) * [0.1, 0.3, 1.0, 2.0]
         p, r = rng.uniform(-100, 100), rng.uniform(-0.1, 0.7)
-        got = lib.lookup_blended(x, p, r)
+        got = lib.lookup(x, p, r, blend=True)
         d, x_bar, u_bar, K_bar = brute_force_blend(lib, x, p, r)
         assert D_PRIME @ (got.x_bar - x) ** 2 == pytest.approx(d, rel=1e-9, abs=1e-12)
         np.testing.assert_allclose(got.x_bar, x_bar, atol=1e-12)
@@ -136,7 +136,7 @@ def test_blend_at_a_library_push_is_that_trajectory(robot):
     x = np.array([0.01, 0.1, -0.2, 0.3])
     t = 12  # p = 23.5 N on the middle row
     p, r = lib.arrays["push"][t]
-    got = lib.lookup_blended(x, p, r)
+    got = lib.lookup(x, p, r, blend=True)
     assert got.pair == (t, t) and got.weight == 0.0 and got.traj == t
     plain = lib.lookup(x, p, r)
     assert got.knot == plain.knot
@@ -148,7 +148,7 @@ def test_blended_lookup_of_a_non_finite_push_is_a_library_knot(robot):
     lib = unchecked(synthetic(robot))
     x = np.array([0.01, 0.1, -0.2, 0.3])
     for p, traj in ((np.inf, 13), (-np.inf, 7), (np.nan, None)):
-        got = lib.lookup_blended(x, p, 0.3)
+        got = lib.lookup(x, p, 0.3, blend=True)
         assert got.pair == (got.traj, got.traj) and traj in (None, got.traj)
         assert np.all(np.isfinite(got.u_bar)) and np.all(np.isfinite(got.K_bar))
 
@@ -203,11 +203,11 @@ def test_a_blend_that_is_no_trajectory_of_the_robot_is_switched(robot):
     assert [seg.split for seg in jump._rows[0][1]] == [5.0, 15.0]
     x = jump.trajectory(1)[0][3]
     for p, t in ((4.0, 0), (6.0, 1), (14.0, 1), (16.0, 2)):
-        got = jump.lookup_blended(x, p, robot.head)
+        got = jump.lookup(x, p, robot.head, blend=True)
         assert got.pair == (t, t) and got.weight == 0.0
         plain = jump.lookup(x, p, robot.head)
         assert (got.traj, got.knot) == (plain.traj, plain.knot)
-    got = smooth.lookup_blended(x, 4.0, robot.head)
+    got = smooth.lookup(x, 4.0, robot.head, blend=True)
     assert got.pair == (0, 1) and got.weight == pytest.approx(0.4)
 
 
@@ -223,11 +223,11 @@ def test_default_library_blends_but_where_the_hip_bend_appears(robot):
     }
     assert split == {(46.25, 55.0, 0.353), (40.0, 46.25, 0.653)}
     x = np.zeros(4)
-    got = library.lookup_blended(x, 39.33, 0.353)
+    got = library.lookup(x, 39.33, 0.353, blend=True)
     assert push[list(got.pair), 0].tolist() == [30.0, 46.25]
     assert got.weight == pytest.approx((39.33 - 30.0) / 16.25)
-    assert push[library.lookup_blended(x, 51.0, 0.353).traj, 0] == 46.25
-    assert push[library.lookup_blended(x, 51.5, 0.353).traj, 0] == 55.0
+    assert push[library.lookup(x, 51.0, 0.353, blend=True).traj, 0] == 46.25
+    assert push[library.lookup(x, 51.5, 0.353, blend=True).traj, 0] == 55.0
 
 
 def test_regions_choose_the_trajectory(robot):
@@ -324,12 +324,11 @@ def test_rejects_inconsistent_arrays(robot):
 def test_lookup_is_fast(robot, blended):
     """A guard (the figure is in benchmarks/bench_library.py): 20 us goal, 5x headroom."""
     lib = unchecked(synthetic(robot, n_knots=300))
-    lookup = lib.lookup_blended if blended else lib.lookup
     x = np.array([0.01, 0.1, -0.2, 0.3])
     times = []
     for _ in range(2000):
         t0 = time.perf_counter()
-        lookup(x, 12.0, 0.4)
+        lib.lookup(x, 12.0, 0.4, blend=blended)
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 100e-6
 

@@ -14,7 +14,7 @@ Lookup (paper V.A), for an estimate ``(x_hat, p_hat, r_hat)``:
    distance over the cell's knots, which are stored contiguously per cell;
 3. that knot's ``x_bar``, ``u_bar``, ``K_bar`` for eq. (7).
 
-:meth:`TrajectoryLibrary.lookup_blended` (beyond the paper) reads the law the
+``TrajectoryLibrary.lookup(..., blend=True)`` (beyond the paper) reads the law the
 library holds *between* its pushes. Within the row of the region table holding
 ``r_hat``, the constant-push trajectories ordered by their push ``p_0 < p_1 <
 ...`` all start from rest, so knot ``k`` of each is the state ``k T`` after the
@@ -121,7 +121,7 @@ PUSH_WEIGHTS = (10.0, 1000.0)
 
 BLEND_DEFECT_LIMIT = 0.01
 """Largest one-step residual (D'-norm: 0.01 rad, or 0.03 rad/s, in 10 ms) of a blend
-that :meth:`TrajectoryLibrary.lookup_blended` blends. In the default library the
+that ``TrajectoryLibrary.lookup(..., blend=True)`` blends. In the default library the
 blends of neighbouring pushes stay below 0.0065 but two, 0.029 (40 to 46.25 N at
 the head) and 0.033 (46.25 to 55 N at 0.353 m), where a hip bend of 1.7-2 rad
 appears between the two; blending the latter costs 40 % above the optimum at
@@ -234,7 +234,7 @@ class TrajectoryLibrary:
 
     Args:
         arrays, settings, model_hash: As the attributes.
-        robot: The model, for the check of each blend of :meth:`lookup_blended`
+        robot: The model, for the check of each blend of :meth:`lookup`
             against its dynamics (without one, every neighbouring pair is blended).
     """
 
@@ -372,7 +372,7 @@ class TrajectoryLibrary:
         self._index_blends(r_mid, robot)
 
     def _index_blends(self, r_mid: np.ndarray, robot: Robot | None) -> None:
-        """Tables of :meth:`lookup_blended`: rows' pushes and pairs, cells' other knots.
+        """Tables of the blended lookup: rows' pushes and pairs, cells' other knots.
 
         A row's constant-push trajectories are ordered by push (one per push value);
         each neighbouring pair ``(i, j)`` is a :class:`_Segment` (the single
@@ -531,12 +531,16 @@ class TrajectoryLibrary:
         knots, _ = self._cell(p_hat, r_hat)
         return np.unique(self._knot_traj[knots])
 
-    def lookup(self, x_hat: np.ndarray, p_hat: float, r_hat: float) -> Lookup:
+    def lookup(self, x_hat: np.ndarray, p_hat: float, r_hat: float, blend: bool = False) -> Lookup:
         """The control law for an estimate (paper V.A): region, then closest state.
 
         Args:
             x_hat: (nx,) state estimate. p_hat: push estimate [N]. r_hat: its location [m].
+            blend: Blend the row's two constant-push trajectories around ``p_hat``
+                (:meth:`_lookup_blended`) instead of taking the region's trajectory.
         """
+        if blend:
+            return self._lookup_blended(x_hat, p_hat, r_hat)
         knots, scaled = self._cell(p_hat, r_hat)
         y = (x_hat * self._sqrt_w).tolist()
         dist = (scaled[0] - y[0]) ** 2
@@ -548,7 +552,7 @@ class TrajectoryLibrary:
         knot = i - int(a["offsets"][traj])
         return Lookup(traj, knot, a["xs"][i], a["us"][i], a["K"][i], (traj, traj), 0.0)
 
-    def lookup_blended(self, x_hat: np.ndarray, p_hat: float, r_hat: float) -> Lookup:
+    def _lookup_blended(self, x_hat: np.ndarray, p_hat: float, r_hat: float) -> Lookup:
         """The law blended between the row's two pushes around ``p_hat`` (see the module).
 
         The row of the region table holding ``r_hat`` (the nearest beyond it), the
