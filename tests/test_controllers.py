@@ -369,15 +369,14 @@ TRUTH_CHECKS = {
         PushProfile.sequence((15.0, 45.0, 25.0), HEAD, hold=2.0),
         800,
     ),
-    "58 N constant at the head": (PushProfile.constant(58.0, HEAD), 500),
+    "60 N constant at the head": (PushProfile.constant(60.0, HEAD), 500),
     "-38 N constant at the head": (PushProfile.constant(-38.0, HEAD), 500),
 }
 
 
 @pytest.mark.parametrize("name", TRUTH_CHECKS)
 def test_blend_law_with_the_true_state_holds_the_papers_pushes(default_library, name):
-    """Section VI's scenarios and constant head pushes near the held limits. (60 N held
-    too until the torque QP's joint-stop rows, 0ccc4a9; since, both laws fall there.)"""
+    """Section VI's scenarios and the constant head pushes held today, forward and back."""
     push, steps = TRUTH_CHECKS[name]
     sim = SimulatedRobot(ROBOT, push, seed=0)
     ctrl = BalanceController(ROBOT, default_library, use_truth=True)
