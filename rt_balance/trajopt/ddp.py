@@ -93,7 +93,18 @@ class DdpSettings:
         mu_state: Initial augmented-Lagrangian penalty of the state box [1/rad^2].
         mu_max: Penalty beyond which the limits are declared unattainable.
         reg_min, reg_max: Range of the Q_uu regularisation.
+        reg_fail: Least regularisation after a failed backward pass or line search
+            (Q_uu is about 2 T R = 0.02 or more: the rungs below this one repeat the
+            same failed step, ten rollouts each).
         max_outer: Most multiplier updates.
+        hopeless_after, hopeless_violation: A solve whose foot rows [N m, N] or
+            state limits [rad, rad/s] are still off by more than
+            ``hopeless_violation`` after ``hopeless_after`` iterations is given up
+            as infeasible: a start that falls (a warm start from too far, or a push
+            beyond recovery) otherwise spends all of ``max_iter`` on steps of a few
+            thousandths, at ten rollouts each (the 50 N head push warm-started
+            from 47.5 N, with the build's margins, is within 2.4e-3 of them after
+            8 iterations and converges in 35).
         switch: Gauss-Newton iterations (no second derivatives of the dynamics)
             run until the expected merit reduction falls below
             ``switch (1 + |merit|)``; from then on, and for the returned gains, the
@@ -119,6 +130,9 @@ class DdpSettings:
     mu_max: float = 1e10
     reg_min: float = 1e-9
     reg_max: float = 1e8
+    reg_fail: float = 1e-4
+    hopeless_after: int = 10
+    hopeless_violation: float = 0.1
     max_outer: int = 30
     switch: float = 1e-2
     reuse: float = 1e-3
@@ -940,6 +954,15 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
                 if foot > s.foot_tol or state > s.state_tol:
                     break  # near the inner optimum but off the limits: update multipliers.
             exact = exact or expected <= s.switch * scale
+            if iterations == s.hopeless_after:
+                worst = max(ddp.violations())
+                if worst > s.hopeless_violation:
+                    return (
+                        Status.INFEASIBLE,
+                        f"the limits look out of reach: still off by {worst:.2e} after "
+                        f"{iterations} iterations.",
+                        iterations,
+                    )
         foot, state = ddp.violations()
         log.debug(
             "DDP outer %d: %d iterations, merit %.6g, foot %.2e, state %.2e, mu %.1e/%.1e",
@@ -998,7 +1021,7 @@ def _iteration(ddp: _Ddp, merit: float, tol: float) -> tuple[float, float] | Non
             dV1, dV2 = ddp.backward(*ddp.cost_terms())
         except (_NotPositiveDefiniteError, np.linalg.LinAlgError) as err:
             log.debug("DDP backward pass failed (%s); regularisation %.1e", err, ddp.reg)
-            ddp.reg = max(10.0 * ddp.reg, s.reg_min)
+            ddp.reg = max(10.0 * ddp.reg, s.reg_fail)
             continue
         full = -(dV1 + dV2)
         if full <= tol * (1.0 + abs(merit)):
@@ -1020,7 +1043,7 @@ def _iteration(ddp: _Ddp, merit: float, tol: float) -> tuple[float, float] | Non
                 ddp.xs[:], ddp.us[:], ddp.force[:] = trial
                 ddp.reg = max(ddp.reg / 10.0, s.reg_min)
                 return trial_merit, full
-        ddp.reg = max(10.0 * ddp.reg, s.reg_min)
+        ddp.reg = max(10.0 * ddp.reg, s.reg_fail)
     return None
 
 
