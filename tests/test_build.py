@@ -79,6 +79,23 @@ def test_margins_tighten_the_problem(robot):
         Problem.build(robot, np.zeros(4), (0.0, 0.0), 20, angle_margin=2.0)
 
 
+def test_closed_loop_cost_is_the_cost_on_its_own_push_and_inf_when_it_falls(robot):
+    """C' of eq. (4)'s law: its own cost at its own push, above the optimum nearby, inf
+    for a push it cannot hold."""
+    head = robot.head
+    law = rb.optimal_trajectory(robot, np.zeros(4), (20.0, head), 150)
+    own = Problem.build(robot, np.zeros(4), (20.0, head), 150)
+    assert closed_loop_cost(robot, law, (20.0, head), own) == pytest.approx(law.cost, rel=1e-6)
+    opt = rb.optimal_trajectory(robot, np.zeros(4), (26.0, head), 150, warm_start=law)
+    near = Problem.build(robot, np.zeros(4), (26.0, head), 150)
+    c_prime = closed_loop_cost(robot, law, (26.0, head), near)
+    assert opt.cost < c_prime < opt.cost + 1000.0
+    far = Problem.build(robot, np.zeros(4), (120.0, head), 150)
+    assert closed_loop_cost(robot, law, (120.0, head), far) == np.inf
+    with pytest.raises(ValueError, match="constant push"):
+        closed_loop_cost(robot, law, (30.0, head), near)
+
+
 @pytest.mark.slow
 def test_a_hard_push_keeps_the_margins(robot):
     """The 50 N head-push optimum bends the hip to its limit; planned with margins it stays 0.03

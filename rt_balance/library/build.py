@@ -39,7 +39,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +141,11 @@ def closed_loop_cost(
     """``C'``: total cost of a trajectory's neighbouring-optimal control under another push.
 
     The law ``u = us[k] - K[k] (x - xs[k])`` (eq. 4) is brought inside the torque
-    and foot limits by the torque QP at the true state, as it would be at run time.
+    box and the foot rows at the true state, nearest in the Euclidean norm: the
+    run-time torque QP's rows at the state, with the whole sole
+    (:func:`rt_balance.trajopt.ddp.policy_rollout`). The QP's end-of-step rows
+    are left out: they move the torques only where the centre of pressure drifts
+    past an edge within the step, and cost three robot derivatives a knot.
 
     Args:
         robot: The model. result: A TrajectoryResult (xs, us, K).
@@ -149,25 +153,28 @@ def closed_loop_cost(
 
     Returns:
         The total cost (eq. 1 plus the terminal value), or ``inf`` if the robot falls
-        (checked at each knot with its torque, as the optimiser's constraints are).
+        (a joint beyond its limit, or the centre of pressure off the sole or the
+        foot lifting, at any knot with its torque, as :meth:`Robot.fell` judges).
     """
-    from rt_balance.torque_qp import TorqueQP
+    from rt_balance.trajopt.ddp import policy_rollout
 
-    qp = TorqueQP(robot, cop_margin=0.0)
-    xs_ref, us_ref, K = result.xs, result.us, result.K
-    n = len(us_ref)
-    xs = np.empty_like(xs_ref)
-    us = np.empty_like(us_ref)
-    xs[0] = problem.x0
     p, r = push
-    u = us_ref[0]
-    for k in range(n):
-        u = qp.solve(us_ref[k] - K[k] @ (xs[k] - xs_ref[k]), xs[k], p, r, u).u
-        if robot.fell(xs[k], u, p, r) is not None:
-            return math.inf
-        us[k] = u
-        xs[k + 1] = robot.step(xs[k], u, p, r)
-    if robot.fell(xs[n], u, p, r) is not None:
+    if not np.allclose(problem.push, (p, r)):
+        raise ValueError(f"the problem's push is not the constant push {push}.")
+    whole_sole = replace(problem, cop_margin=0.0, angle_margin=0.0)
+    rollout = policy_rollout(whole_sole, result.xs, result.us, result.K)
+    if rollout is None:
+        return math.inf
+    xs, us, force = rollout
+    q = xs[:, : robot.nq]
+    rows = whole_sole.foot_values(us, force)
+    if (
+        np.any(q < robot.q_lower)
+        or np.any(q > robot.q_upper)
+        or rows[:, :2].max() > 0.0
+        or force[:, 1].min() <= 0.0
+        or robot.fell(xs[-1], us[-1], p, r) is not None
+    ):
         return math.inf
     return problem.total_cost(xs, us)
 
