@@ -8,9 +8,8 @@ import pytest
 
 from rt_balance.cost import lqr
 from rt_balance.robot import Robot
-from rt_balance.trajopt.interior_qp import InteriorPointQp
 from rt_balance.trajopt.problem import Problem, Status
-from rt_balance.trajopt.transcription import _guess, _Transcription, solve_sqp
+from rt_balance.trajopt.transcription import _Transcription, solve_sqp
 
 log = logging.getLogger(__name__)
 
@@ -151,34 +150,6 @@ def test_infeasible_head_push_is_reported_fast(robot):
     assert np.all(np.isfinite(res.xs)) and np.all(np.isfinite(res.us))
     assert np.isfinite(res.cost)
     assert elapsed < 30.0
-
-
-def test_interior_point_certifies_an_infeasible_qp():
-    """z0 + z1 = e over the unit box: a Farkas certificate for e = 5, a solution for e = 1.5."""
-    none = np.zeros(0, dtype=np.intp)
-    qp = InteriorPointQp(
-        2, np.array([0, 1]), np.array([0, 1]), np.array([0, 0]), np.array([0, 1]),
-        none, none, np.array([0, 1]), np.array([2]),
-    )  # fmt: skip
-    box = (np.zeros(2), np.ones(2), np.zeros(0), np.zeros(0), np.zeros(2))
-    bad = qp.solve(np.ones(2), np.zeros(2), np.ones(2), np.array([5.0]), *box)
-    assert not bad.converged and bad.infeasible
-    good = qp.solve(np.ones(2), np.zeros(2), np.ones(2), np.array([1.5]), *box)
-    assert good.converged and not good.infeasible
-    np.testing.assert_allclose(good.x, [0.75, 0.75], atol=1e-8)
-
-
-def test_infeasible_sqp_subproblem_needs_no_proxsuite(robot):
-    """The 150 N head push's first QP: the interior point's certificate, proxsuite never set up."""
-    problem = Problem.build(robot, np.zeros(robot.nx), (150.0, robot.head), 100)
-    tr = _Transcription(problem)
-    z = tr.pack(*_guess(problem, None, None))
-    status, _, _ = tr.solve_qp(z, tr.linearise(z))
-    assert status == "PRIMAL_INFEASIBLE" and not tr._initialised
-    mild = Problem.build(robot, np.zeros(robot.nx), (20.0, robot.head), 100)
-    tr = _Transcription(mild)
-    z = tr.pack(*_guess(mild, None, None))
-    assert tr.solve_qp(z, tr.linearise(z))[0] == "SOLVED"
 
 
 def test_too_fast_initial_velocity_is_infeasible(robot):

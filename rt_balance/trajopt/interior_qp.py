@@ -20,21 +20,13 @@ O(n b^2) for half bandwidth b, a millisecond at 300 knots, where a general
 sparse solver spends tens. The sparsity pattern is fixed, so every index into
 the band is computed once.
 
-The method stops at a tolerance relative to the problem's scale. When it fails
-to converge it looks for a certificate of primal infeasibility (Farkas) in its
-last multipliers, which grow without bound on an infeasible QP: scaled to
-``max |(y, lam)| = 1``, any ``y`` and ``lam >= 0`` with
-
-    r = E'y + G'lam,   delta = e'y + h'lam,   sum_i |r_i| max(|lo_i|, |hi_i|) < -delta
-
-prove that no z meets the rows (every feasible z lies in the box, and would
-give ``r'z <= delta``). Without one the caller falls back to a solver that
-judges infeasibility (proxsuite in :mod:`rt_balance.trajopt.transcription`).
+The method stops at a tolerance relative to the problem's scale. It does not
+judge infeasibility: when it fails to converge the caller falls back to a solver
+that does (proxsuite in :mod:`rt_balance.trajopt.transcription`).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,8 +53,6 @@ class IpmResult:
         x: (n,) primal solution. y: (m_e,) equality multipliers.
         lam: (2 n + m_i,) inequality multipliers (upper box, lower box, F rows).
         iterations: Newton iterations taken.
-        infeasible: Not converged, and the last multipliers certify that no
-            point meets the rows (see the module docstring).
     """
 
     converged: bool
@@ -70,7 +60,6 @@ class IpmResult:
     y: np.ndarray
     lam: np.ndarray
     iterations: int
-    infeasible: bool = False
 
 
 class InteriorPointQp:
@@ -235,8 +224,7 @@ class InteriorPointQp:
                 lam = lam + a_d * dlam
                 if not (np.abs(x).max() < _DIVERGED and np.abs(lam).max() < _DIVERGED):
                     break
-        infeasible = _farkas(ops, y, lam, e, h, np.maximum(np.abs(lo), np.abs(hi)))
-        return IpmResult(False, x, y, lam, it, infeasible)
+        return IpmResult(False, x, y, lam, it)
 
     def _newton(
         self,
@@ -297,26 +285,6 @@ class _Operators:
         n = qp.n
         Ftw = np.bincount(qp.f_cols, self.f_vals * w[2 * n + qp.f_rows], minlength=n)
         return w[:n] - w[n : 2 * n] + Ftw
-
-
-def _farkas(
-    ops: _Operators, y: np.ndarray, lam: np.ndarray, e: np.ndarray, h: np.ndarray, reach: np.ndarray
-) -> bool:
-    """Whether (y, lam) certify that ``E z = e, G z <= h`` has no solution.
-
-    Args:
-        ops: The QP's operators. y: (m_e,), lam: (2 n + m_i,) multipliers.
-        e: (m_e,), h: (2 n + m_i,) right-hand sides. reach: (n,) ``max(|lo|, |hi|)``,
-            the largest |z_i| in the box.
-    """
-    with np.errstate(over="ignore", invalid="ignore"):
-        scale = max(float(np.abs(y).max(initial=0.0)), float(np.abs(lam).max(initial=0.0)))
-        if not (math.isfinite(scale) and scale > 0.0):
-            return False
-        y_hat, lam_hat = y / scale, np.maximum(lam, 0.0) / scale
-        r = ops.Et(y_hat) + ops.Gt(lam_hat)
-        delta = float(e @ y_hat + h @ lam_hat)
-        return bool(float(np.abs(r) @ reach) < -delta)
 
 
 def _step(v: np.ndarray, dv: np.ndarray, cap: float = 1.0) -> float:

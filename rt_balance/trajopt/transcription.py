@@ -251,10 +251,8 @@ class _Transcription:
             z: (N m,) the point. lin: its linearisation.
 
         Returns:
-            status: ``SOLVED``; ``PRIMAL_INFEASIBLE`` when the interior point
-            certifies it (Farkas, see :mod:`rt_balance.trajopt.interior_qp`); or
-            when the interior point fails otherwise, proxsuite's status name less
-            its ``PROXQP_`` prefix (``PRIMAL_INFEASIBLE``, ...);
+            status: ``SOLVED``, or when the interior point fails, proxsuite's
+            status name less its ``PROXQP_`` prefix (``PRIMAL_INFEASIBLE``, ...);
             z_new: (N m,) the QP's solution; multiplier: its largest multiplier.
         """
         N, nx = self.N, self.nx
@@ -281,9 +279,6 @@ class _Transcription:
         if ipm.converged:
             multiplier = float(max(np.abs(ipm.y).max(), np.abs(ipm.lam).max()))
             return "SOLVED", ipm.x, multiplier
-        if ipm.infeasible:
-            log.debug("interior point: certificate of infeasibility at %d", ipm.iterations)
-            return "PRIMAL_INFEASIBLE", z.copy(), 0.0
         log.debug("interior point did not converge in %d iterations: proxsuite", ipm.iterations)
         if not self._initialised:
             self.qp.init(self.H, self.g, self.A_eq, b, self.C, self.l, self.u)
