@@ -68,6 +68,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -173,9 +174,10 @@ class LibraryFileError(ValueError):
     """A library file that cannot be used, with the reason in one sentence."""
 
 
-@dataclass(frozen=True)
-class Lookup:
+class Lookup(NamedTuple):
     """The result of one lookup: the closest library state and its control law.
+
+    A named tuple (a third of a frozen dataclass's construction time, at 100 Hz).
 
     Attributes:
         traj: Index of the trajectory chosen (of a blend: the one weighted more).
