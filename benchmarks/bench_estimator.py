@@ -1,4 +1,7 @@
-"""EKF timings: one control step (predict + update, eqs. 13-20) and its parts.
+"""Estimator timings: one control step (predict + update, eqs. 13-20) and its parts.
+
+The paper's EKF and the controllers' default, the IMM of EKFs over push
+locations (:class:`rt_balance.push_imm.PushImm`: four modes, RK4 prediction).
 
 Measurements come from a closed-loop run (the true robot under an LQR on the true
 state, the paper's sensor noise) of the paper's 42 N push at the head, released
@@ -14,6 +17,7 @@ from _timing import measure, table
 import rt_balance as rb
 from rt_balance.cost import Cost, lqr
 from rt_balance.estimator import Ekf, paper_noise
+from rt_balance.push_imm import PushImm
 
 
 def recorded_run(robot: rb.Robot, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -37,8 +41,8 @@ def main(runs: int = 20000) -> None:
     robot = rb.Robot.paper()
     us, zs = recorded_run(robot, runs + 100)
 
-    def replay(faulty: bool):
-        ekf = Ekf(robot)
+    def replay(faulty: bool, make=Ekf):
+        ekf = make(robot)
         pairs = iter(zip(us, zs, strict=True))
 
         def step() -> None:
@@ -55,6 +59,11 @@ def main(runs: int = 20000) -> None:
     rows = [
         ("EKF step (predict + update)", measure(replay(False), runs)),
         ("EKF step, one component dropped", measure(replay(True), runs // 4)),
+        ("IMM step (4 modes, predict + update)", measure(replay(False, PushImm), runs // 4)),
+        (
+            "  of which robot.predict_derivatives (RK4)",
+            measure(lambda: robot.predict_derivatives(x, u, 42.0, robot.head), runs // 4),
+        ),
         (
             "  of which robot.step_derivatives",
             measure(lambda: robot.step_derivatives(x, u, 42.0, robot.head), runs // 4),

@@ -126,11 +126,25 @@ def _profile(args: argparse.Namespace, robot: Robot) -> PushProfile:
     return PushProfile.impulse(args.velocity)
 
 
+def _estimator(args: argparse.Namespace, robot: Robot) -> object | None:
+    """The estimator ``--estimator`` names (None: the true state is used)."""
+    if args.truth or args.controller == "optimal":
+        return None
+    if args.estimator == "ekf":
+        from rt_balance.estimator import Ekf
+
+        return Ekf(robot)
+    from rt_balance.push_imm import PushImm
+
+    return PushImm(robot)
+
+
 def _controller(args: argparse.Namespace, robot: Robot) -> Controller:
     from rt_balance import controllers
 
+    estimator = _estimator(args, robot)
     if args.controller == "lqr":
-        return controllers.LqrGainScheduling(robot, use_truth=args.truth)
+        return controllers.LqrGainScheduling(robot, use_truth=args.truth, estimator=estimator)
     if args.controller == "optimal":
         return controllers.OptimalController(robot)
     from rt_balance.library.store import TrajectoryLibrary
@@ -148,7 +162,7 @@ def _controller(args: argparse.Namespace, robot: Robot) -> Controller:
                 flush=True,
             )
         library = TrajectoryLibrary.default(robot, progress=_print_progress)
-    return controllers.BalanceController(robot, library, use_truth=args.truth)
+    return controllers.BalanceController(robot, library, use_truth=args.truth, estimator=estimator)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -166,7 +180,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.library is not None and not Path(args.library).is_file():
         raise UsageError(f"library file not found: {args.library}")
     steps = max(1, round(args.duration / robot.T))
-    truth = " (true state)" if args.truth or args.controller == "optimal" else " (EKF)"
+    truth = (
+        " (true state)"
+        if args.truth or args.controller == "optimal"
+        else f" ({'EKF' if args.estimator == 'ekf' else 'IMM estimator'})"
+    )
     info = f"controller {args.controller}{truth}; push {profile.name}; seed {args.seed}"
     recorder = None if args.no_record else Recording(robot, args.output, info=info)
     try:
@@ -433,6 +451,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--library", help="trajectory library file (default: the cached default)")
     run.add_argument(
         "--truth", action="store_true", help="give the controller the true state and push"
+    )
+    run.add_argument(
+        "--estimator",
+        choices=("imm", "ekf"),
+        default="imm",
+        help="imm (EKFs over push locations, the default) or ekf (the paper's single EKF)",
     )
     run.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     run.add_argument(

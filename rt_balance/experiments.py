@@ -8,7 +8,7 @@ paper's sensor noise) and writes, under ``out_dir``:
   the reason wherever they differ; the goals and whether they are met; the plots;
 * ``results.json``: every figure of the report by name, for machines;
 * ``fig*.png``: the plots (matplotlib, Agg backend);
-* ``*.rrd``: rerun recordings of the three scenarios (library controller, EKF).
+* ``*.rrd``: rerun recordings of the three scenarios (library controller, estimator).
 
 The experiments (paper figure numbers):
 
@@ -28,9 +28,11 @@ The experiments (paper figure numbers):
   (ankle, knee, hip) beside the two-link human of the same mass and height:
   bisection limits, the squat strategy, its library, held push and step time.
 
-Every closed-loop experiment runs twice: with the EKF (the controller sees only
-the noisy measurements) and with the true state and push (``use_truth``), so the
-price of estimation shows. The cost of a run is eq. (1) summed over its steps
+Every closed-loop experiment runs twice: with the controllers' default
+estimator (:class:`rt_balance.push_imm.PushImm`, EKFs of section V.B over push
+locations; the controller sees only the noisy measurements) and with the true
+state and push (``use_truth``), so the price of estimation shows. Result keys
+say ``ekf`` for the estimated runs. The cost of a run is eq. (1) summed over its steps
 with ``x_d`` the equilibrium of the true push at each step, plus the terminal
 LQR value of the last state (the same total as :class:`rt_balance.cost.Cost`);
 a run that falls costs infinity.
@@ -1015,7 +1017,7 @@ def _fig17_row(
         c, c_opt = row[name], row["optimal"]
         row[f"{name}_ratio"] = c / c_opt if c is not None and c_opt else None
     log.info(
-        "fig17 p = %+.1f N: optimal %s, library %s (true state), %s (EKF)",
+        "fig17 p = %+.1f N: optimal %s, library %s (true state), %s (estimator)",
         p,
         row["optimal"],
         row["library_truth"],
@@ -1100,7 +1102,7 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
     )
     held = fwd["library_ekf"]
     add(
-        "Library controller with the EKF: largest forward head push held [N]",
+        "Library controller with the estimator: largest forward head push held [N]",
         PAPER["library_forward_held"],
         round(held, 1),
         held >= PAPER["library_forward_held"],
@@ -1109,7 +1111,7 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
         f"holds {fwd.get('library_truth', math.nan):.1f} N given the true state: the paper's "
         "figure needs a foot or fall rule it does not state (ours: a 0.2 m sole, the ankle at "
         "sole height, any CoP excursion past an edge is a fall). The gap between the true "
-        "state and the EKF is the price of estimation.",
+        "state and the estimator is the price of estimation.",
     )
 
     def used(mode: str) -> float | None:
@@ -1119,7 +1121,7 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
 
     used_p, used_truth = used("ekf"), used("truth")
     add(
-        "Trajectory used for the 42 N head push, EKF [N]",
+        "Trajectory used for the 42 N head push, estimator [N]",
         PAPER["trajectory_for_42N"],
         used_p,
         used_p is not None and abs(used_p - PAPER["trajectory_for_42N"]) <= 1.0,
@@ -1150,7 +1152,7 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
     ):
         ok = results[key]["ekf"]["balanced"]
         add(
-            f"{label}: keeps balance (EKF)",
+            f"{label}: keeps balance (estimator)",
             "yes",
             "yes" if ok else f"no ({results[key]['ekf']['fell']})",
             ok,
@@ -1232,8 +1234,9 @@ def _markdown(results: dict[str, Any]) -> str:
         "",
         "Every run is the 100 Hz loop on the simulated robot (RK4 at 1 kHz, the paper's sensor "
         "noise, seed {seed}). A run falls when a joint leaves its limits, the centre of "
-        "pressure passes a sole edge by any amount or the foot lifts. 'EKF': the controller "
-        "sees only the noisy measurements; 'true state': it is given the true state and push. "
+        "pressure passes a sole edge by any amount or the foot lifts. 'estimator': the "
+        "controller sees only the noisy measurements, through the IMM of EKFs over push "
+        "locations; 'true state': it is given the true state and push. "
         "Cost: eq. (1) with x_d the equilibrium of the true push at each step, plus the "
         "terminal LQR value; a fall costs infinity.".format(seed=results["config"]["seed"]),
         "",
@@ -1241,7 +1244,7 @@ def _markdown(results: dict[str, Any]) -> str:
     if results["quick"]:
         lines += [
             "**Quick version** (CI): shorter runs, a coarse search for the largest held push, "
-            "no LQR-with-EKF search, a Fig. 17 grid of one push each way and only the "
+            "no LQR-with-estimator search, a Fig. 17 grid of one push each way and only the "
             "bisection limits already cached. Run without `--quick` for the full report.",
             "",
         ]
@@ -1257,10 +1260,10 @@ def _markdown(results: dict[str, Any]) -> str:
     names = {
         "fig17_mean_within_5pct_truth": "Fig. 17 mean cost above optimal ≤ 5% (true state)",
         "fig17_worst_within_20pct_truth": "Fig. 17 worst cost above optimal ≤ 20% (true state)",
-        "fig17_mean_within_5pct_ekf": "Fig. 17 mean cost above optimal ≤ 5% (EKF)",
-        "fig17_worst_within_20pct_ekf": "Fig. 17 worst cost above optimal ≤ 20% (EKF)",
-        "library_ekf_limit_within_5pct_forward": "EKF library limit ≥ 95% of bisection, forward",
-        "library_ekf_limit_within_5pct_backward": "EKF library limit ≥ 95% of bisection, backward",
+        "fig17_mean_within_5pct_ekf": "Fig. 17 mean cost above optimal ≤ 5% (estimator)",
+        "fig17_worst_within_20pct_ekf": "Fig. 17 worst cost above optimal ≤ 20% (estimator)",
+        "library_ekf_limit_within_5pct_forward": "estimated-state limit ≥ 95% of bisection, fwd",
+        "library_ekf_limit_within_5pct_backward": "estimated-state limit ≥ 95% of bisection, back",
         "report_time": "the whole report within 10 min (quick: 60 s) [s]",
     }
     for key, goal in results["goals"].items():
@@ -1293,9 +1296,9 @@ def _markdown(results: dict[str, Any]) -> str:
     )
     for name, label in (
         ("lqr_truth", "LQR gain scheduling, true state"),
-        ("lqr_ekf", "LQR gain scheduling, EKF"),
+        ("lqr_ekf", "LQR gain scheduling, estimator"),
         ("library_truth", "library controller, true state"),
-        ("library_ekf", "library controller, EKF"),
+        ("library_ekf", "library controller, estimator"),
     ):
         if name not in fwd:
             continue
@@ -1313,9 +1316,9 @@ def _markdown(results: dict[str, Any]) -> str:
         for direction, entry in (("forward", fwd), ("backward", bwd))
         for name, label in (
             ("lqr_truth", "LQR, true state"),
-            ("lqr_ekf", "LQR, EKF"),
+            ("lqr_ekf", "LQR, estimator"),
             ("library_truth", "library, true state"),
-            ("library_ekf", "library, EKF"),
+            ("library_ekf", "library, estimator"),
         )
         if name in entry and entry["bisection"] is not None and entry[name] > entry["bisection"]
     ]
@@ -1373,12 +1376,12 @@ def _markdown(results: dict[str, Any]) -> str:
         "on the same simulated robot; 'optimal (model)' is the optimiser's own cost on the "
         "discrete model. Falls in this grid: optimal controller "
         f"{f17['optimal_falls']}, library with the true state {f17['library_truth_falls']}, "
-        f"library with the EKF {f17['library_ekf_falls']} (a library fall where the optimal "
+        f"library with the estimator {f17['library_ekf_falls']} (a library fall where the optimal "
         "controller held counts as an infinite excess).",
         "",
         "![Fig. 17](fig17_cost.png)",
         "",
-        "| p [N] | optimal (model) | optimal | library, true state | ratio | library, EKF "
+        "| p [N] | optimal (model) | optimal | library, true state | ratio | library, estimator "
         "| ratio |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -1392,7 +1395,7 @@ def _markdown(results: dict[str, Any]) -> str:
         "",
         "## The price of estimation",
         "",
-        "| experiment | cost, true state | cost, EKF | EKF / true |",
+        "| experiment | cost, true state | cost, estimator | estimator / true |",
         "|---|---|---|---|",
     ]
     for key, label in (
@@ -1435,7 +1438,7 @@ def _markdown(results: dict[str, Any]) -> str:
         lines += ["", f"## {title}", ""]
         outcome = "keeps balance" if ekf["balanced"] else f"falls at {ekf['fall_time']:.2f} s"
         lines.append(
-            f"{entry['push']}, {entry['duration']:g} s, library controller with the EKF: "
+            f"{entry['push']}, {entry['duration']:g} s, library controller with the estimator: "
             f"{outcome}; cost {_fmt(ekf['cost'], 2)}; QP fallbacks {ekf['qp_fallbacks']}; "
             f"controller step p50 {1e3 * ekf['step_time_p50']:.2f} ms, "
             f"p99 {1e3 * ekf['step_time_p99']:.2f} ms."
@@ -1598,7 +1601,7 @@ class _Plots:
         ax.plot(
             p, col("library_truth"), "o", mfc="none", mec="r", ms=9, label="library, true state"
         )
-        ax.plot(p, col("library_ekf"), "x", color="m", ms=7, label="library, EKF")
+        ax.plot(p, col("library_ekf"), "x", color="m", ms=7, label="library, estimator")
         top = np.nanmax(
             np.concatenate([col(k) for k in ("optimal", "library_truth", "library_ekf")])
         )

@@ -205,8 +205,10 @@ class PushImm:
         self._gate1 = chi2_quantile(s.gate_probability, 1)
         self._eye = np.eye(nm)
         self._predict = robot.predict_derivatives if s.rk4 else robot.step_derivatives
-        self._H = np.zeros((self.nz, nm))
-        self._H[:nq, :nq] = np.eye(nq)
+        self._F = np.repeat(np.eye(nm)[None], n, axis=0)
+        self._Hs = np.zeros((n, self.nz, nm))
+        self._Hs[:, :nq, :nq] = np.eye(nq)
+        self._es = np.zeros((n, self.nz))
         vmax = 5.0 * robot.v_max
         self._lo = np.concatenate((robot.q_lower - 1.0, -vmax, [-s.push_limit, 0.0]))
         self._hi = np.concatenate((robot.q_upper + 1.0, vmax, [s.push_limit, self.r_max]))
@@ -275,41 +277,48 @@ class PushImm:
     def _filter(
         self, u: np.ndarray, z: np.ndarray, usable: np.ndarray
     ) -> tuple[float, np.ndarray, np.ndarray, int]:
+        """Mix, predict, test for an onset, gate and update every mode; batched over modes.
+
+        Only the robot calls go mode by mode; the covariance algebra runs on
+        (modes, ny, ny) stacks.
+        """
         robot, nq, nx = self.robot, self.nq, self.nx
-        n = len(self.locations)
+        r_max = self.r_max
         # IMM mixing.
         c = self._pi.T @ self._mu
         W = self._pi * self._mu[:, None] / c[None, :]
-        ys0 = W.T @ self._ys
-        Ps0 = np.empty_like(self._Ps)
-        for j in range(n):
-            dy = self._ys - ys0[j]
-            Ps0[j] = np.einsum("i,ijk->jk", W[:, j], self._Ps + dy[:, :, None] * dy[:, None, :])
-        # Prediction (eqs. 13, 15, 16), the anchor of r near r_j, and the
-        # linearised measurement (eq. 14).
-        preds = []
-        for j, r_j in enumerate(self.locations.tolist()):
-            y, P = ys0[j], Ps0[j]
-            r = min(max(float(y[nx + 1]), 0.0), self.r_max)
-            d = self._predict(y[:nx], u, y[nx], r)
-            F = self._eye.copy()
-            F[:nx, :nx] = d.fx
-            F[:nx, nx] = d.fp
-            F[:nx, nx + 1] = d.fr
-            P = F @ P @ F.T + self.S
-            y = np.concatenate((d.x_next, y[nx:]))
-            y, P = _anchor(y, P, r_j, self._anchor_var)
-            r = min(max(float(y[nx + 1]), 0.0), self.r_max)
-            a = robot.ankle_force_derivatives(y[:nx], u, y[nx], r)
-            H = self._H.copy()
-            H[nq:, :nx] = a.dx
-            H[nq:, nx] = a.dp
-            H[nq:, nx + 1] = a.dr
-            e = z - np.concatenate((y[:nq], a.f))
-            preds.append((y, P, H, np.where(usable, e, 0.0)))
+        ys = W.T @ self._ys
+        dy = self._ys[None, :, :] - ys[:, None, :]
+        Ps = np.einsum("ij,ikl->jkl", W, self._Ps) + np.einsum("ij,jik,jil->jkl", W, dy, dy)
+        # Prediction (eqs. 13, 15, 16).
+        F = self._F
+        for j in range(len(ys)):
+            y = ys[j]
+            d = self._predict(y[:nx], u, y[nx], min(max(float(y[-1]), 0.0), r_max))
+            F[j, :nx, :nx] = d.fx
+            F[j, :nx, nx] = d.fp
+            F[j, :nx, nx + 1] = d.fr
+            ys[j, :nx] = d.x_next
+        Ps = F @ Ps @ F.transpose(0, 2, 1) + self.S
+        # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
+        Pr = Ps[:, -1, :].copy()
+        s = Pr[:, -1] + self._anchor_var
+        ys += Pr * ((self.locations - ys[:, -1]) / s)[:, None]
+        g = Pr / np.sqrt(s)[:, None]
+        Ps -= g[:, :, None] * g[:, None, :]
+        H, e = self._Hs, self._es
+        for j in range(len(ys)):
+            y = ys[j]
+            a = robot.ankle_force_derivatives(y[:nx], u, y[nx], min(max(float(y[-1]), 0.0), r_max))
+            H[j, nq:, :nx] = a.dx
+            H[j, nq:, nx] = a.dp
+            H[j, nq:, nx + 1] = a.dr
+            e[j, nq:] = z[nq:] - a.f
+        e[:, :nq] = z[:nq] - ys[:, :nq]
+        e[:, ~usable] = 0.0
         idx = np.flatnonzero(usable)
-        best = min(_nis(P, H, self.T, e, idx) for _, P, H, e in preds) if idx.size else 0.0
-        gated_mask = self._gate(c, preds, usable)
+        best = float(_nis(Ps, H, self.T, e, idx).min()) if idx.size else 0.0
+        gated_mask = self._gate(c, Ps, H, e, usable)
         if best > self._onset or gated_mask.any():
             # An onset: the push jumped. Open its variance in every mode. (A gate
             # alone rejected the ankle force of a push that grew past what an
@@ -317,33 +326,32 @@ class PushImm:
             # 50 N head push held at 42 N with the force gated.)
             self.onsets += 1
             logger.debug("push onset: best mode NIS %.1f, %d gated", best, gated_mask.sum())
-            for _, P, _, _ in preds:
-                P[nx, nx] += self.settings.onset_std**2
-            gated_mask = self._gate(c, preds, usable)
+            Ps[:, nx, nx] += self.settings.onset_std**2
+            gated_mask = self._gate(c, Ps, H, e, usable)
         used = usable & ~gated_mask
         self._rejected = np.where(gated_mask, self._rejected + 1, 0)
         gated = int(gated_mask.sum())
         self.outliers += gated
         idx = np.flatnonzero(used)
-        loglik = np.zeros(n)
         nis_out = 0.0
-        ys, Ps = np.empty_like(self._ys), np.empty_like(self._Ps)
-        T = self.T[np.ix_(idx, idx)]
-        for j, (y, P, H, e) in enumerate(preds):
-            if idx.size:
-                Hu, eu = H[idx], e[idx]
-                PHt = P @ Hu.T
-                Sn = Hu @ PHt + T
-                Sinv = np.linalg.inv(Sn)
-                K = PHt @ Sinv
-                y = y + K @ eu
-                A = self._eye - K @ Hu
-                P = A @ P @ A.T + K @ T @ K.T  # Joseph form
-                nis = float(eu @ Sinv @ eu)
-                sign, logdet = np.linalg.slogdet(Sn)
-                loglik[j] = -0.5 * (nis + logdet) if sign > 0 else -math.inf
-                nis_out += c[j] * nis
-            ys[j], Ps[j] = _onto_link(y, 0.5 * (P + P.T), self.r_max)
+        loglik = np.zeros(len(ys))
+        if idx.size:
+            Hu, eu = H[:, idx, :], e[:, idx]
+            T = self.T[np.ix_(idx, idx)]
+            PHt = Ps @ Hu.transpose(0, 2, 1)
+            Sn = Hu @ PHt + T
+            Sinv = np.linalg.inv(Sn)
+            K = PHt @ Sinv
+            w = np.einsum("jab,jb->ja", Sinv, eu)
+            ys = ys + np.einsum("jab,jb->ja", PHt, w)
+            A = self._eye - K @ Hu
+            Ps = A @ Ps @ A.transpose(0, 2, 1) + K @ T @ K.transpose(0, 2, 1)  # Joseph form
+            nis = np.einsum("ja,ja->j", eu, w)
+            sign, logdet = np.linalg.slogdet(Sn)
+            loglik = np.where(sign > 0, -0.5 * (nis + logdet), -math.inf)
+            nis_out = float(c @ nis)
+        Ps = 0.5 * (Ps + Ps.transpose(0, 2, 1))
+        ys, Ps = _onto_link(ys, Ps, r_max)
         lw = np.log(np.maximum(c, 1e-300)) + loglik
         lw -= lw.max()
         mu = np.exp(lw)
@@ -352,29 +360,23 @@ class PushImm:
         self._ys, self._Ps = ys, Ps
         if used[:nq].all():
             self._q_good = z[:nq].copy()
-        e_out = sum(m * e for m, (_, _, _, e) in zip(self._mu, preds, strict=True))
-        return float(nis_out), np.asarray(e_out), used, gated
+        return nis_out, self._mu @ e, used, gated
 
     def _gate(
-        self,
-        c: np.ndarray,
-        preds: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-        usable: np.ndarray,
+        self, c: np.ndarray, Ps: np.ndarray, H: np.ndarray, e: np.ndarray, usable: np.ndarray
     ) -> np.ndarray:
         """(nz,) bool, the usable components whose mode-combined innovation fails the gate.
 
         Each component alone, ``e_mix_i^2 > gate1 s_mix_i`` with the mixture's
         innovation ``e_mix = sum_j c_j e_j`` and variance ``s_mix = sum_j c_j
-        (H_j P_j H_j' + T + (e_j - e_mix)^2)_ii`` (c: the predicted mode probabilities).
+        (H_j P_j H_j' + T + (e_j - e_mix)^2)_ii`` (c: the predicted mode
+        probabilities; Ps, H, e: the modes' (n, ny, ny), (n, nz, ny), (n, nz)).
         """
         if not usable.any():
             return np.zeros(self.nz, dtype=bool)
-        e_mix = sum(m * e for m, (_, _, _, e) in zip(c, preds, strict=True))
-        s_mix = sum(
-            m * (np.einsum("ij,jk,ik->i", H, P, H) + self.T.diagonal() + (e - e_mix) ** 2)
-            for m, (_, P, H, e) in zip(c, preds, strict=True)
-        )
-        return usable & (e_mix * e_mix > self._gate1 * s_mix)
+        e_mix = c @ e
+        spread = np.einsum("jab,jbc,jac->ja", H, Ps, H) + self.T.diagonal() + (e - e_mix) ** 2
+        return usable & (e_mix * e_mix > self._gate1 * (c @ spread))
 
     def _diverged(self, result: tuple[float, np.ndarray, np.ndarray, int]) -> str | None:
         if self._rejected.max() >= self.settings.reinit_after:
@@ -427,38 +429,27 @@ class PushImm:
         )
 
 
-def _anchor(y: np.ndarray, P: np.ndarray, r_j: float, var: float) -> tuple[np.ndarray, np.ndarray]:
-    """The pseudo-measurement ``r = r_j`` with variance ``var`` [m^2] on a mode's ``(x, p, r)``.
-
-    Keeps each mode near its own grid location where the push is weak or
-    absent (``r`` unobservable), so that the modes still span the link when a
-    new push comes; under a push the force's information outweighs it. A
-    scalar update: ``P - P_r P_r' / (P_rr + var)``, symmetric by construction.
-    """
-    Pr = P[-1].copy()
-    s = Pr[-1] + var
-    y = y + Pr * ((r_j - y[-1]) / s)
-    g = Pr / math.sqrt(s)
-    return y, P - g[:, None] * g
-
-
-def _onto_link(y: np.ndarray, P: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """A mode's estimate with ``r`` projected onto ``[0, r_max]`` along its covariance.
+def _onto_link(ys: np.ndarray, Ps: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """The modes' estimates (n, ny) with ``r`` projected onto ``[0, r_max]`` along each covariance.
 
     The estimate projection of constrained Kalman filtering (as the EKF's): ``x``
     and ``p`` move with ``r`` as far as they are correlated with it.
     """
-    r = float(y[-1])
-    bound = min(max(r, 0.0), r_max)
-    if bound != r and P[-1, -1] > 0.0:
-        y = y - P[:, -1] * ((r - bound) / P[-1, -1])
-        y[-1] = bound
-    return y, P
+    r = ys[:, -1]
+    excess = r - np.clip(r, 0.0, r_max)
+    out = (excess != 0.0) & (Ps[:, -1, -1] > 0.0)
+    if out.any():
+        ys = ys.copy()
+        ys[out] -= Ps[out, :, -1] * (excess[out] / Ps[out, -1, -1])[:, None]
+        ys[out, -1] = np.clip(r[out], 0.0, r_max)
+    return ys, Ps
 
 
-def _nis(P: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray) -> float:
-    """Normalised innovation squared of the components ``idx``."""
-    Hu = H[idx]
-    Sn = Hu @ P @ Hu.T + T[np.ix_(idx, idx)]
-    eu = e[idx]
-    return float(eu @ np.linalg.solve(Sn, eu))
+def _nis(
+    Ps: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray
+) -> np.ndarray:
+    """(n,) normalised innovation squared of each mode on the components ``idx``."""
+    Hu = H[:, idx, :]
+    Sn = Hu @ Ps @ Hu.transpose(0, 2, 1) + T[np.ix_(idx, idx)]
+    eu = e[:, idx]
+    return np.einsum("ja,ja->j", eu, np.linalg.solve(Sn, eu[:, :, None])[:, :, 0])
