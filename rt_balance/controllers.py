@@ -320,10 +320,9 @@ class BalanceController(_Base):
       with the push; the blend follows it to first order between the library's
       pushes, where the nearest trajectory is off by its whole distance (Fig. 17:
       over the r = 0.353 m grid with the true state the mean excess over the
-      optimal controller's cost falls from +266 % to +2.6 %, the worst from
+      optimal controller's cost falls from +266 % to +3.2 %, the worst from
       +2139 % to +12 %). Where two neighbours lie too far apart to blend the
-      library switches between them as the paper does, each side taking its
-      neighbouring pair's blend extended to the switch where that holds.
+      library switches between them as the paper does.
     * ``"nearest"``: the paper's V.A, the trajectory of the control region holding
       ``(p_hat, r_hat)`` and its closest knot
       (:meth:`rt_balance.library.store.TrajectoryLibrary.lookup`).

@@ -353,7 +353,7 @@ def test_blend_law_costs_near_the_optimal_between_library_pushes(default_library
 def test_blend_law_meets_the_fig17_goals_with_the_true_state(default_library):
     """Issue 7's goals over the Fig. 17 grid at 0.353 m (six pushes a direction up to 59 N
     forward and 40 N back, about 0.97 of the recoverable limits), where the optimal
-    controller stands: mean excess within 5 %, worst within 20 % (+2.6 % and +11.8 %
+    controller stands: mean excess within 5 %, worst within 20 % (+3.2 % and +11.8 %
     here; the nearest trajectory +266 % and +2139 %)."""
     pushes = [59.0 * (i + 1) / 6 for i in range(6)] + [-40.0 * (i + 1) / 6 for i in range(6)]
     excess = fig17_excess(default_library, pushes)

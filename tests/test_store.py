@@ -211,37 +211,8 @@ def test_a_blend_that_is_no_trajectory_of_the_robot_is_switched(robot):
     assert got.pair == (0, 1) and got.weight == pytest.approx(0.4)
 
 
-def test_a_split_is_approached_by_the_neighbouring_blend_where_it_is_a_trajectory(robot):
-    """Rest, rest, bent, rest at 0, 10, 20, 30 N: the 0/10 N blend extends to the 15 N
-    split (w up to 1.5); above it, and around the 25 N split, a trajectory alone."""
-    pushes = np.array([0.0, 10.0, 20.0, 30.0])
-    rest, bent = np.zeros(4), np.array([0.3, -1.5, 0.0, 0.0])
-    lib = rollouts(robot, pushes, [rest, rest, bent, rest])
-    segments = lib._rows[0][1]
-    assert [(seg.split, seg.below, seg.above) for seg in segments] == [
-        (None, None, None),
-        (15.0, 0, None),
-        (25.0, None, None),
-    ]
-    x = lib.trajectory(1)[0][5]
-    got = lib.lookup(x, 12.0, robot.head, blend=True)
-    assert got.pair == (0, 1) and got.weight == pytest.approx(1.2)
-    (x0, u0, K0), (x1, u1, K1) = lib.trajectory(0), lib.trajectory(1)
-    k = got.knot
-    np.testing.assert_allclose(got.x_bar, x0[k] + 1.2 * (x1[k] - x0[k]), atol=1e-12)
-    np.testing.assert_allclose(got.K_bar, K0[k] + 1.2 * (K1[k] - K0[k]), atol=1e-12)
-    knot, _, u, _ = lib.blended_knot(got.pair, got.weight, k)
-    assert knot == k
-    np.testing.assert_allclose(u, u0[k] + 1.2 * (u1[k] - u0[k]), atol=1e-12)
-    for p, t in ((17.0, 2), (24.0, 2), (26.0, 3)):
-        got = lib.lookup(x, p, robot.head, blend=True)
-        assert got.pair == (t, t) and got.weight == 0.0
-
-
 def test_default_library_blends_but_where_the_hip_bend_appears(robot):
-    """Two pairs of the shipped library are split: 46.25/55 N at 0.353 m, 40/46.25 N at the
-    head; the torso's is approached by its neighbours' blends from both sides, the head's
-    from below only (above, the extrapolated blend's residual exceeds the limit)."""
+    """Two pairs of the shipped library are split: 46.25/55 N at 0.353 m, 40/46.25 N at the head."""
     library = TrajectoryLibrary.default(robot)
     push = library.arrays["push"]
     split = {
@@ -252,17 +223,14 @@ def test_default_library_blends_but_where_the_hip_bend_appears(robot):
     }
     assert split == {(46.25, 55.0, 0.353), (40.0, 46.25, 0.653)}
     x = np.zeros(4)
-    cases = {  # push, r: the pair blended and its weight
-        (39.33, 0.353): ([30.0, 46.25], (39.33 - 30.0) / 16.25),
-        (51.0, 0.353): ([30.0, 46.25], 21.0 / 16.25),  # below the 51.25 N split
-        (51.5, 0.353): ([55.0, 67.5], -3.5 / 12.5),  # above it
-        (42.0, 0.653): ([33.75, 40.0], 8.25 / 6.25),  # below the 42.5 N split
-        (44.0, 0.653): ([46.25, 46.25], 0.0),  # above it: 46.25 N alone
-    }
-    for (p, r), (pair, weight) in cases.items():
-        got = library.lookup(x, p, r, blend=True)
-        assert push[list(got.pair), 0].tolist() == pair, (p, r)
-        assert got.weight == pytest.approx(weight), (p, r)
+    got = library.lookup(x, 39.33, 0.353, blend=True)
+    assert push[list(got.pair), 0].tolist() == [30.0, 46.25]
+    assert got.weight == pytest.approx((39.33 - 30.0) / 16.25)
+    assert push[library.lookup(x, 51.0, 0.353, blend=True).traj, 0] == 46.25
+    assert push[library.lookup(x, 51.5, 0.353, blend=True).traj, 0] == 55.0
+    # The paper's 42 N at the head: the 40 N trajectory alone (see the store's docstring).
+    got = library.lookup(x, 42.0, 0.653, blend=True)
+    assert push[got.traj, 0] == 40.0 and got.pair == (got.traj, got.traj)
 
 
 def test_regions_choose_the_trajectory(robot):

@@ -32,9 +32,10 @@ order in the distance between the two; a pair whose half-way blend is not one
 (its one-step residual under eq. (2) at the mid push exceeds
 :data:`BLEND_DEFECT_LIMIT`) lies too far apart for a linear model of the
 family, and is not blended: its law switches at the region edge between the
-two, as in :meth:`lookup`. Up to that edge each side takes its neighbouring
-pair's blend extrapolated (``w`` beyond [0, 1]) where that passes the same check
-at the edge, and the side's own trajectory where it does not. The cell's
+two, as in :meth:`lookup`. (Extrapolating a neighbouring pair's blend up to
+that edge was tried: 49.2 N on Fig. 17 went from +8.4 % to +1.4 %, but at the
+head the 33.75/40 N blend extrapolated to 42 N let the foot tilt at 1.2 s with
+the push estimated, where the 40 N trajectory alone holds.) The cell's
 trajectories of other kinds
 (instantaneous pushes, recovery) are searched as in :meth:`lookup` beside the
 blend. The blend's D'-distance is one matrix-vector product per step: for ``a =
@@ -56,7 +57,6 @@ never sees half a file and an interrupted write leaves the old one intact.
 from __future__ import annotations
 
 import bisect
-import dataclasses
 import hashlib
 import itertools
 import json
@@ -129,9 +129,8 @@ BLEND_DEFECT_LIMIT = 0.01
 that ``TrajectoryLibrary.lookup(..., blend=True)`` blends. In the default library the
 blends of neighbouring pushes stay below 0.0065 but two, 0.029 (40 to 46.25 N at
 the head) and 0.033 (46.25 to 55 N at 0.353 m), where a hip bend of 1.7-2 rad
-appears between the two; at 49.2 N (Fig. 17, true state) blending the latter
-costs 40 % above the optimum, the 46.25 N trajectory alone 8 %, the 30/46.25 N
-blend extended to the split 1.4 %."""
+appears between the two; blending the latter costs 40 % above the optimum at
+49.2 N (Fig. 17, true state), switching 8 %."""
 
 DEFECT_KNOTS = 16
 """How many knots of a pair :meth:`TrajectoryLibrary._blend_defect` checks at load
@@ -154,9 +153,6 @@ class _Segment:
         start, delta: (n, nx + nu + nu nx) knot ``k`` of i, ``(x, u, K.ravel())``, and
             j's less i's: the blend with weight w is ``start[k] + w delta[k]``.
         split: None to blend; else the push [N] where the law switches from i to j.
-        below, above: On a split pair, the index in the row of the neighbouring
-            pair whose blend extends to the split from below (above), or None
-            where the side's own trajectory holds the law alone.
     """
 
     pair: tuple[int, int]
@@ -166,8 +162,6 @@ class _Segment:
     start: np.ndarray
     delta: np.ndarray
     split: float | None
-    below: int | None = None
-    above: int | None = None
 
 
 class LibraryFileError(ValueError):
@@ -186,8 +180,7 @@ class Lookup(NamedTuple):
         K_bar: (nu, nx) its gain: ``u = u_bar - K_bar (x - x_bar)`` (eq. 7).
         pair: The two trajectories ``(i, j)`` blended, ``(traj, traj)`` for one.
         weight: Weight ``w`` of ``pair[1]``: the law is ``(1 - w)`` times that of
-            ``pair[0]`` plus ``w`` times that of ``pair[1]`` at ``knot`` (beyond
-            [0, 1] where a pair's blend is extended to a split).
+            ``pair[0]`` plus ``w`` times that of ``pair[1]`` at ``knot``.
     """
 
     traj: int
@@ -392,9 +385,7 @@ class TrajectoryLibrary:
         trajectory ``(i, i)`` in a row of one). With a robot, a pair whose blend
         is not a trajectory of the model (:meth:`_blend_defect` above
         :data:`BLEND_DEFECT_LIMIT`) is not blended but split at the region edge
-        between the two, as :meth:`lookup` does, and each side of the split is
-        extended by its neighbouring pair's blend where that passes the same
-        check at the split (:meth:`_extend_splits`).
+        between the two, as :meth:`lookup` does.
         """
         a = self.arrays
         region, kind, offsets, push = a["region"], a["kind"], a["offsets"], a["push"]
@@ -456,11 +447,8 @@ class TrajectoryLibrary:
                     split,
                 )
                 segments.append(segment)
-            pushes = list(by_push)
-            if robot is not None:
-                segments = self._extend_splits(robot, pushes, segments)
-            self._segments.update((seg.pair, seg) for seg in segments)
-            self._rows.append((pushes, segments))
+                self._segments[(i, j)] = segment
+            self._rows.append((list(by_push), segments))
             cells = []
             for knots, _ in self._cells[row]:
                 other = knots[~constant[self._knot_traj[knots]]]
@@ -475,40 +463,6 @@ class TrajectoryLibrary:
             (a["xs"][knots], a["us"][knots], a["K"][knots].reshape(len(knots), -1))
         )
 
-    def _extend_splits(
-        self, robot: Robot, pushes: list[float], segments: list[_Segment]
-    ) -> list[_Segment]:
-        """The row's segments, each split one extended by its neighbours where they allow.
-
-        Below a split at ``p_s`` the pair under it, ``(p_a, p_b)``, is blended on
-        to ``p_s`` with ``w = (p - p_a) / (p_b - p_a) > 1`` when its residual
-        (:meth:`_blend_defect`) at ``w(p_s)`` is within :data:`BLEND_DEFECT_LIMIT`;
-        above it the pair over it likewise with ``w < 0``. That pair's blend is the
-        first-order model of the family on that side; the split pair's nearer
-        trajectory alone is the zeroth-order one.
-
-        Args:
-            robot: The model. pushes: The row's pushes [N], ascending.
-            segments: Its segments, one per neighbouring pair.
-        """
-        out = list(segments)
-        for s, seg in enumerate(segments):
-            if seg.split is None:
-                continue
-            sides = {}
-            for side, n in (("below", s - 1), ("above", s + 1)):
-                if not 0 <= n < len(segments) or segments[n].split is not None:
-                    continue
-                near = segments[n]
-                w = (seg.split - pushes[n]) / (pushes[n + 1] - pushes[n])
-                defect = self._blend_defect(
-                    robot, near.knots_a, near.knots_b, near.table[:, 2], *near.pair, w
-                )
-                if defect <= BLEND_DEFECT_LIMIT:
-                    sides[side] = n
-            out[s] = dataclasses.replace(seg, **sides)
-        return out
-
     def _blend_defect(
         self,
         robot: Robot,
@@ -517,38 +471,35 @@ class TrajectoryLibrary:
         apart: np.ndarray,
         i: int,
         j: int,
-        w: float = 0.5,
     ) -> float:
-        """How far the blend of trajectories i and j with weight w is from a model trajectory.
+        """How far the half-way blend of trajectories i and j is from a trajectory of the model.
 
-        The largest one-step residual ``|x_w(k+1) - f(x_w(k), u_w(k), p_w, r_w)|``
-        under D' (eq. 2) of the blend ``x_w = x_i + w (x_j - x_i)``, ``u_w`` alike,
-        at the push ``(p_w, r_w)`` blended alike, over the :data:`DEFECT_KNOTS`
+        The largest one-step residual ``|x_b(k+1) - f(x_b(k), u_b(k), p_m, r_m)|``
+        under D' (eq. 2) of the blend ``x_b = (x_i + x_j) / 2``, ``u_b = (u_i +
+        u_j) / 2`` at the mid push ``(p_m, r_m)``, over the :data:`DEFECT_KNOTS`
         knots where the two lie furthest apart. Were f linear the blend would be
-        a trajectory exactly, for any w; the residual is f's curvature times the
-        squared distance between the two (a deep hip bend on one and not the
-        other makes it large).
+        a trajectory exactly; the residual is f's curvature times the squared
+        distance between the two (a deep hip bend on one and not the other makes
+        it large).
 
         Args:
             robot: The model. knots_a, knots_b: (n,) the pair's knots at each time step.
             apart: (n,) squared D'-distance between the two at each time step.
-            i, j: The trajectories. w: The weight of j (half-way by default; outside
-                [0, 1] the blend is extrapolated).
+            i, j: The trajectories.
 
         Returns:
             The residual [D'-norm of a state: rad, with velocities scaled by sqrt 0.1].
         """
         a = self.arrays
         xs, us = a["xs"], a["us"]
-        p_w, r_w = a["push"][i] + w * (a["push"][j] - a["push"][i])
+        p_m, r_m = 0.5 * (a["push"][i] + a["push"][j])
         steps = len(knots_a) - 1
         worst = 0.0
         for k in np.argsort(apart[:steps])[-DEFECT_KNOTS:]:
             ka, kb = int(knots_a[k]), int(knots_b[k])
-            ka_next, kb_next = int(knots_a[k + 1]), int(knots_b[k + 1])
-            x = xs[ka] + w * (xs[kb] - xs[ka])
-            x_next = xs[ka_next] + w * (xs[kb_next] - xs[ka_next])
-            step = robot.step(x, us[ka] + w * (us[kb] - us[ka]), float(p_w), float(r_w))
+            x = 0.5 * (xs[ka] + xs[kb])
+            x_next = 0.5 * (xs[knots_a[k + 1]] + xs[knots_b[k + 1]])
+            step = robot.step(x, 0.5 * (us[ka] + us[kb]), float(p_m), float(r_m))
             worst = max(worst, float(np.sqrt((((x_next - step) * self._sqrt_w) ** 2).sum())))
         return worst
 
@@ -611,10 +562,8 @@ class TrajectoryLibrary:
         """The law blended between the row's two pushes around ``p_hat`` (see the module).
 
         The row of the region table holding ``r_hat`` (the nearest beyond it), the
-        constant-push pair ``p_i <= p_hat < p_{i+1}`` and ``w``; on a pair split at
-        its region edge (:meth:`_index_blends`) the neighbouring pair extended to
-        the split on that side (w beyond [0, 1]), or the side's trajectory alone
-        (w 0 or 1); then the knot of the
+        constant-push pair ``p_i <= p_hat < p_{i+1}`` and ``w`` (0 or 1 on a pair
+        split at its region edge, see :meth:`_index_blends`); then the knot of the
         blend closest to ``x_hat`` under D', or a knot of the cell's other kinds of
         trajectory when one is closer.
 
@@ -632,12 +581,7 @@ class TrajectoryLibrary:
         seg = segments[s]
         p_a, p_b = pushes[s], pushes[min(s + 1, len(pushes) - 1)]
         if seg.split is not None:
-            extend = seg.below if p_hat < seg.split else seg.above
-            if extend is None:
-                w = 0.0 if p_hat < seg.split else 1.0
-            else:
-                seg, p_a, p_b = segments[extend], pushes[extend], pushes[extend + 1]
-                w = float((p_hat - p_a) / (p_b - p_a))
+            w = 0.0 if p_hat < seg.split else 1.0
         else:
             w = float((p_hat - p_a) / (p_b - p_a)) if p_b > p_a else 0.0
             w = 0.0 if math.isnan(w) else min(max(w, 0.0), 1.0)
