@@ -13,11 +13,32 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from _timing import measure, table
+from _timing import table
 
 import rt_balance as rb
 from rt_balance.library.build import BuildSettings, build_library
 from rt_balance.library.store import TrajectoryLibrary
+
+
+def interleaved(
+    funs: dict[str, Callable[[], None]], runs: int, warmup: int = 20
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Wall and thread-CPU times [s] of ``runs`` calls of each fun, called in turn.
+
+    Taking the funs in turn lets each see the same load on a shared machine; the
+    CPU time leaves out the time slices other processes take.
+    """
+    for _ in range(warmup):
+        for fun in funs.values():
+            fun()
+    times = {name: (np.empty(runs), np.empty(runs)) for name in funs}
+    for i in range(runs):
+        for name, fun in funs.items():
+            c0, t0 = time.thread_time(), time.perf_counter()
+            fun()
+            times[name][0][i] = time.perf_counter() - t0
+            times[name][1][i] = time.thread_time() - c0
+    return times
 
 
 def main(runs: int = 20000, build: bool = False) -> None:
@@ -63,13 +84,17 @@ def main(runs: int = 20000, build: bool = False) -> None:
     for name, figure, goal in rows:
         print(f"| {name} | {figure} | {goal} |")
     print()
-    timings = [
-        ("lookup + closest state, pushed cells", measure(calls(pushes, False), runs)),
-        ("lookup + closest state, zero-push cell", measure(calls(zero, False), runs)),
-        ("blended lookup + closest state, pushed cells", measure(calls(pushes, True), runs)),
-        ("blended lookup + closest state, zero-push cell", measure(calls(zero, True), runs)),
-    ]
-    goals = {name: "<= 20 us" for name, _ in timings}
+    funs = {
+        "lookup + closest state, pushed cells": calls(pushes, False),
+        "lookup + closest state, zero-push cell": calls(zero, False),
+        "blended lookup + closest state, pushed cells": calls(pushes, True),
+        "blended lookup + closest state, zero-push cell": calls(zero, True),
+    }
+    times = interleaved(funs, runs)
+    timings = [(name, wall) for name, (wall, _) in times.items()]
+    timings += [(f"{name}, CPU time", cpu) for name, (_, cpu) in times.items()]
+    goals = {name: "<= 20 us" for name in funs}
+    print(f"load average {os.getloadavg()[0]:.2f}")
     print(table(timings, "us", goals))
 
 
