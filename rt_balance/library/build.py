@@ -415,6 +415,20 @@ def _per_joint(robot: Robot, values: tuple[float, ...], what: str) -> np.ndarray
     )
 
 
+def _expected_cost(task: tuple[str, Callable[..., Chain], tuple]) -> tuple[int, float, float]:
+    """Sort key submitting the longest tasks first, so that a pool ends on short ones.
+
+    Adaptive chains before single points; among them the higher push location
+    and the forward direction first (the head row's forward chain holds the most
+    trajectories: 11 of 37 in the default library, at about 60 optimisations).
+    """
+    _, fn, args = task
+    if fn is _adaptive_chain:
+        _, r, sign, _, _ = args
+        return 0, -r, -sign
+    return 1, 0.0, 0.0
+
+
 def _run_task(fn: Callable[..., Chain], args: tuple) -> Chain:
     return fn(*args)
 
@@ -506,6 +520,7 @@ def build_library(
     done = len(chains)
     if done:
         log.info("resuming: %d of %d tasks already done in %s", done, len(tasks), folder)
+    todo.sort(key=_expected_cost)
     t0 = time.perf_counter()
     with _executor(workers, scheduler) as pool:
         futures = {pool.submit(_run_task, fn, args): name for name, fn, args in todo}
