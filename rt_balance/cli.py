@@ -162,7 +162,9 @@ def _controller(args: argparse.Namespace, robot: Robot) -> Controller:
                 flush=True,
             )
         library = TrajectoryLibrary.default(robot, progress=_print_progress)
-    return controllers.BalanceController(robot, library, use_truth=args.truth, estimator=estimator)
+    return controllers.BalanceController(
+        robot, library, use_truth=args.truth, estimator=estimator, law=args.law
+    )
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -451,6 +453,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--library", help="trajectory library file (default: the cached default)")
     run.add_argument(
         "--truth", action="store_true", help="give the controller the true state and push"
+    )
+    run.add_argument(
+        "--law",
+        choices=("blend", "nearest"),
+        default="blend",
+        help="blend (neighbouring trajectories blended by the push, the default) or "
+        "nearest (the paper's nearest trajectory)",
     )
     run.add_argument(
         "--estimator",

@@ -138,3 +138,18 @@ def test_the_entry_point_runs_as_a_program():
     )
     assert res.returncode == 2
     one_sentence(res.stderr)
+
+
+@pytest.mark.parametrize(
+    "extra, label",
+    [
+        (["--estimator", "ekf"], "(EKF)"),
+        (["--law", "nearest"], "(IMM estimator)"),
+        ([], "(IMM estimator)"),
+    ],
+)
+def test_run_takes_the_estimator_and_the_law(extra, label, capsys):
+    code = main(["run", "--duration", "0.3", "--push", "10", "--no-record", *extra])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert label in out and "balanced for 0.30 s" in out
