@@ -785,8 +785,8 @@ def reproduce(
             results["fig2"] = _library_summary(library)
             plots.regions(library, "fig02_regions.png")
 
-        def library_ctrl(use_truth: bool) -> Any:
-            return BalanceController(robot, library, use_truth=use_truth)
+        def library_ctrl(use_truth: bool, law: str = "blend") -> Any:
+            return BalanceController(robot, library, use_truth=use_truth, law=law)
 
         scenarios = {
             "fig4_8": (PushProfile.constant(42.0, robot.head), cfg.constant_duration),
@@ -921,7 +921,7 @@ def _fig17(
     limits: _Limits,
     targets: _Targets,
     optimal: Any,
-    library_ctrl: Callable[[bool], Any],
+    library_ctrl: Callable[..., Any],
 ) -> dict[str, Any]:
     """Costs of the library controller and of the optimal controller over a push grid."""
     from rt_balance.trajopt.optimal import optimal_trajectory
@@ -956,7 +956,7 @@ def _fig17(
     out: dict[str, Any] = {"r": TORSO_R, "bisection": bounds, "range_from": ranges, "rows": rows}
     held = [row for row in rows if row["optimal"] is not None]
     out["optimal_falls"] = len(rows) - len(held)
-    for name in ("library_truth", "library_ekf"):
+    for name in ("library_truth", "library_nearest_truth", "library_ekf"):
         excess = [
             math.inf if row[name] is None else row[name] / row["optimal"] - 1.0 for row in held
         ]
@@ -995,9 +995,14 @@ def _fig17_row(
     p: float,
     model: Any,
     optimal: Any,
-    library_ctrl: Callable[[bool], Any],
+    library_ctrl: Callable[..., Any],
 ) -> dict[str, Any]:
-    """One push of Fig. 17: the optimal and the library controllers on the simulated robot."""
+    """One push of Fig. 17: the optimal and the library controllers on the simulated robot.
+
+    The library controller runs with its default law (the blend) on the true
+    state and on the estimate, and with the paper's nearest-trajectory law on
+    the true state.
+    """
     push = PushProfile.constant(p, TORSO_R)
     row: dict[str, Any] = {
         "p": p,
@@ -1007,13 +1012,14 @@ def _fig17_row(
     runs = {
         "optimal": optimal(robot, horizon=cfg.horizon),
         "library_truth": library_ctrl(True),
+        "library_nearest_truth": library_ctrl(True, "nearest"),
         "library_ekf": library_ctrl(False),
     }
     for name, ctrl in runs.items():
         trace = simulate(robot, ctrl, push, cfg.horizon * robot.T, seed=cfg.seed, targets=targets)
         row[name] = _finite(trace.cost)
         row[f"{name}_fell"] = trace.fell
-    for name in ("library_truth", "library_ekf"):
+    for name in ("library_truth", "library_nearest_truth", "library_ekf"):
         c, c_opt = row[name], row["optimal"]
         row[f"{name}_ratio"] = c / c_opt if c is not None and c_opt else None
     log.info(
@@ -1160,16 +1166,21 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
         )
     f17 = results["fig17"]
     worst = f17["library_truth_max_excess"]
+    nearest = _pct_pair(
+        f17["library_nearest_truth_mean_excess"], f17["library_nearest_truth_max_excess"]
+    )
     add(
         "Fig. 17: library cost above optimal, mean / worst (true state)",
         "close to optimal near library pushes, worse far from them",
         _pct_pair(f17["library_truth_mean_excess"], worst),
         worst is not None and worst <= 0.20,
-        "The paper gives the comparison as a plot only. Between library pushes eq. (7) "
-        "follows a trajectory made for another push: it settles off the push's equilibrium "
-        "with a steady torque, and the cost grows with the distance to the nearest library "
-        f"push (the library controller fell under {f17['library_truth_falls']} of the "
-        f"{len(f17['rows'])} pushes).",
+        "The paper gives the comparison as a plot only. Its law follows the nearest "
+        "library trajectory, made for another push, and the cost grows with the distance "
+        "to it (here, with the paper's law: mean / worst "
+        f"{nearest}). "
+        "The default law blends the two trajectories around the push, which follows the "
+        "optimal family to first order (the library controller fell under "
+        f"{f17['library_truth_falls']} of the {len(f17['rows'])} pushes).",
     )
     return rows
 
@@ -1381,14 +1392,16 @@ def _markdown(results: dict[str, Any]) -> str:
         "",
         "![Fig. 17](fig17_cost.png)",
         "",
-        "| p [N] | optimal (model) | optimal | library, true state | ratio | library, estimator "
-        "| ratio |",
-        "|---|---|---|---|---|---|---|",
+        "| p [N] | optimal (model) | optimal | library, true state | ratio "
+        "| paper's nearest law, true state | ratio | library, estimator | ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in f17["rows"]:
         lines.append(
             f"| {row['p']:+.1f} | {_fmt(row['optimal_model'], 2)} | {_fmt(row['optimal'], 2)} | "
             f"{_fmt(row['library_truth'], 2)} | {_fmt(row['library_truth_ratio'], 3)} | "
+            f"{_fmt(row['library_nearest_truth'], 2)} | "
+            f"{_fmt(row['library_nearest_truth_ratio'], 3)} | "
             f"{_fmt(row['library_ekf'], 2)} | {_fmt(row['library_ekf_ratio'], 3)} |"
         )
     lines += [
@@ -1601,11 +1614,23 @@ class _Plots:
         ax.plot(
             p, col("library_truth"), "o", mfc="none", mec="r", ms=9, label="library, true state"
         )
-        ax.plot(p, col("library_ekf"), "x", color="m", ms=7, label="library, estimator")
-        top = np.nanmax(
-            np.concatenate([col(k) for k in ("optimal", "library_truth", "library_ekf")])
+        ax.plot(
+            p,
+            col("library_nearest_truth"),
+            "s",
+            mfc="none",
+            mec="g",
+            ms=7,
+            label="paper's nearest law, true state",
         )
-        for key, color in (("library_truth", "r"), ("library_ekf", "m")):
+        ax.plot(p, col("library_ekf"), "x", color="m", ms=7, label="library, estimator")
+        shown = ("optimal", "library_truth", "library_nearest_truth", "library_ekf")
+        top = np.nanmax(np.concatenate([col(k) for k in shown]))
+        for key, color in (
+            ("library_truth", "r"),
+            ("library_nearest_truth", "g"),
+            ("library_ekf", "m"),
+        ):
             fell = np.isnan(col(key))
             if fell.any() and np.isfinite(top):
                 ax.plot(p[fell], np.full(fell.sum(), 1.05 * top), "v", color=color, ms=7)
