@@ -43,9 +43,17 @@ nx, nu from the robot, knot index k)::
     A foot-row excess the knot QPs cannot remove (an infeasible problem) is
     penalised by mu_foot c^2 / 2.
 
-The regularisation mu_reg I is added to Q_uu. It rises tenfold when Q_uu is not
-positive definite or a value is not finite (the backward pass is restarted, as
-in crocoddyl) or the line search fails, and falls after an accepted step.
+The regularisation mu_reg I is added to Q_uu. It rises tenfold, to at least
+DdpSettings.reg_fail, when Q_uu is not positive definite or a value is not
+finite (the backward pass is restarted, as in crocoddyl) or the line search
+fails, and falls after an accepted step.
+
+Cost: the linearisation and the cost terms are batched over the knots; the
+backward recursion, which is not, runs compiled by numba (``_backward_kernel``,
+with the knot QPs of small_qp.py): 3 ms of CPU at 300 knots with the cost
+terms, measured at load 5 (43 ms wall at load 1 in Python before); the forward pass
+steps each knot with two Pinocchio calls (``_Step``) and costs most of an
+iteration.
 """
 
 from __future__ import annotations
