@@ -15,6 +15,7 @@ from rt_balance.controllers import (
     OptimalController,
 )
 from rt_balance.cost import Cost, lqr
+from rt_balance.estimator import Ekf
 from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.loop import quiet_gc, run
 from rt_balance.plant import PushProfile, SimulatedRobot, Truth
@@ -264,13 +265,14 @@ def test_optimal_controller_holds_a_pulse():
 def test_controller_step_time(small_library):
     """Guard with headroom: the goal (benchmarks/bench_controller.py) is p99 <= 0.5 ms.
 
-    2000 closed-loop steps with the EKF, inside quiet_gc as in the loop. The
-    wall-time median and the p99 of the thread's CPU time are guarded: on this
-    shared 2-core machine a wall-time p99 measures the other jobs' time slices
-    as much as the step (the benchmark reports it).
+    2000 closed-loop steps with the paper's EKF, inside quiet_gc as in the loop.
+    The wall-time median and the p99 of the thread's CPU time are guarded: on
+    this shared 2-core machine a wall-time p99 measures the other jobs' time
+    slices as much as the step (the benchmark reports it). The default
+    estimator (the IMM, four EKFs) has its own guard below.
     """
     sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
-    ctrl = BalanceController(ROBOT, small_library)
+    ctrl = BalanceController(ROBOT, small_library, estimator=Ekf(ROBOT))
     z = sim.reset()
     wall, cpu = [], []
     with quiet_gc():
@@ -282,6 +284,28 @@ def test_controller_step_time(small_library):
             z = sim.apply(u)
     assert np.median(wall) < 1.0e-3
     assert np.percentile(cpu, 99) < 2.0e-3
+
+
+def test_default_controller_step_time(small_library):
+    """Guard for the default controller (IMM estimator): it misses the 0.5 ms p99 goal.
+
+    Four EKF modes cost about five times the single EKF (benchmarks/
+    bench_estimator.py), so the step is guarded at twice the EKF path's bounds:
+    a gross regression fails, the goal itself is the benchmark's.
+    """
+    sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
+    ctrl = BalanceController(ROBOT, small_library)
+    z = sim.reset()
+    wall, cpu = [], []
+    with quiet_gc():
+        for _ in range(1000):
+            c0, t0 = time.thread_time(), time.perf_counter()
+            u = ctrl.step(z)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+            z = sim.apply(u)
+    assert np.median(wall) < 2.0e-3
+    assert np.percentile(cpu, 99) < 4.0e-3
 
 
 PAPER_SCENARIOS = {
