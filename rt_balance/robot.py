@@ -507,11 +507,14 @@ class Robot:
             dv+/d. = T a_.  (+ I for v)       dq+/d. = dq/d. + T dv+/d.
         """
         self._check_state(x, u, p, r)
-        nq, nx, nu = self.nq, self.nx, self.nu
         a, jac_a = self._accel_derivatives(x, u, p, r)
+        v_next = x[self.nq :] + self.T * a
+        return self._euler_step(np.concatenate((x[: self.nq] + self.T * v_next, v_next)), jac_a)
+
+    def _euler_step(self, x_next: np.ndarray, jac_a: np.ndarray) -> StepDerivatives:
+        """``x_next`` (nx,) with the Euler step's Jacobians from the accelerations' ``jac_a``."""
+        nx, nu = self.nx, self.nu
         jac = self._step_offset + self._step_scale * np.concatenate((jac_a, jac_a))
-        v_next = x[nq:] + self.T * a
-        x_next = np.concatenate((x[:nq] + self.T * v_next, v_next))
         return StepDerivatives(
             x_next, jac[:, :nx], jac[:, nx : nx + nu], jac[:, nx + nu], jac[:, nx + nu + 1]
         )
@@ -535,20 +538,20 @@ class Robot:
         Returns:
             ``x_next`` (nx,) by RK4, ``fx``, ``fu``, ``fp``, ``fr`` as :meth:`step_derivatives`.
         """
-        d = self.step_derivatives(x, u, p, r)
+        self._check_state(x, u, p, r)
         nq, h = self.nq, self.T
+        a, jac_a = self._accel_derivatives(x, u, p, r)
 
         def rate(s: np.ndarray) -> np.ndarray:
             q = s[:nq]
             tau = u + self._push_torque(q, p, r) if p else u
             return np.concatenate((s[nq:], pin.aba(self.model, self.data, q, s[nq:], tau)))
 
-        k1 = rate(x)
+        k1 = np.concatenate((x[nq:], a))
         k2 = rate(x + 0.5 * h * k1)
         k3 = rate(x + 0.5 * h * k2)
         k4 = rate(x + h * k3)
-        x_next = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-        return StepDerivatives(x_next, d.fx, d.fu, d.fp, d.fr)
+        return self._euler_step(x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4), jac_a)
 
     # --------------------------------------------------------------- ankle force
 
