@@ -271,17 +271,7 @@ def test_controller_step_time(small_library):
     slices as much as the step (the benchmark reports it). The default
     estimator (the IMM, four EKFs) has its own guard below.
     """
-    sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
-    ctrl = BalanceController(ROBOT, small_library, estimator=Ekf(ROBOT))
-    z = sim.reset()
-    wall, cpu = [], []
-    with quiet_gc():
-        for _ in range(2000):
-            c0, t0 = time.thread_time(), time.perf_counter()
-            u = ctrl.step(z)
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.thread_time() - c0)
-            z = sim.apply(u)
+    wall, cpu = _step_times(BalanceController(ROBOT, small_library, estimator=Ekf(ROBOT)), 2000)
     assert np.median(wall) < 1.0e-3
     assert np.percentile(cpu, 99) < 2.0e-3
 
@@ -293,19 +283,24 @@ def test_default_controller_step_time(small_library):
     bench_estimator.py), so the step is guarded at twice the EKF path's bounds:
     a gross regression fails, the goal itself is the benchmark's.
     """
+    wall, cpu = _step_times(BalanceController(ROBOT, small_library), 1000)
+    assert np.median(wall) < 2.0e-3
+    assert np.percentile(cpu, 99) < 4.0e-3
+
+
+def _step_times(ctrl, steps):
+    """Wall and thread-CPU times [s] of ``steps`` closed-loop steps on a 15 N head push."""
     sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
-    ctrl = BalanceController(ROBOT, small_library)
     z = sim.reset()
     wall, cpu = [], []
     with quiet_gc():
-        for _ in range(1000):
+        for _ in range(steps):
             c0, t0 = time.thread_time(), time.perf_counter()
             u = ctrl.step(z)
             wall.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
             z = sim.apply(u)
-    assert np.median(wall) < 2.0e-3
-    assert np.percentile(cpu, 99) < 4.0e-3
+    return wall, cpu
 
 
 PAPER_SCENARIOS = {
