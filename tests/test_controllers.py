@@ -262,37 +262,43 @@ def test_optimal_controller_holds_a_pulse():
     assert ctrl.last.traj == 1
 
 
-def test_controller_step_time(small_library):
+def test_controller_step_time(small_library, reference_time):
     """Guard with headroom: the goal (benchmarks/bench_controller.py) is p99 <= 0.5 ms.
 
     2000 closed-loop steps with the paper's EKF, inside quiet_gc as in the loop.
-    The wall-time median and the p99 of the thread's CPU time are guarded: on
-    this shared 2-core machine a wall-time p99 measures the other jobs' time
-    slices as much as the step (the benchmark reports it). The default
-    estimator (the IMM, four EKFs) has its own guard below.
+    The wall-time median and the p99 of the thread's CPU time are guarded in
+    reference steps (tests/conftest.py): 50 and 100, about 2.5x the 17-19 and
+    25-35 measured. On a shared 2-core machine a wall-time p99 measures the
+    other jobs' time slices as much as the step (the benchmark reports it). The
+    default estimator (the IMM, four EKFs) has its own guard below.
     """
-    wall, cpu = _step_times(BalanceController(ROBOT, small_library, estimator=Ekf(ROBOT)), 2000)
-    assert np.median(wall) < 1.0e-3
-    assert np.percentile(cpu, 99) < 2.0e-3
+    ctrl = BalanceController(ROBOT, small_library, estimator=Ekf(ROBOT))
+    wall, cpu = _step_times(ctrl, 2000, reference_time)
+    assert wall < 50.0 and cpu < 100.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference steps"
 
 
-def test_default_controller_step_time(small_library):
+def test_default_controller_step_time(small_library, reference_time):
     """Guard for the default controller (IMM estimator): it misses the 0.5 ms p99 goal.
 
     Four EKF modes cost about five times the single EKF (benchmarks/
-    bench_estimator.py), so the step is guarded at twice the EKF path's bounds:
-    a gross regression fails, the goal itself is the benchmark's.
+    bench_estimator.py); median and CPU p99 are guarded at 120 and 240
+    reference steps, about 2.5x the 40-45 and 50-75 measured: a gross
+    regression fails, the goal itself is the benchmark's.
     """
-    wall, cpu = _step_times(BalanceController(ROBOT, small_library), 1000)
-    assert np.median(wall) < 2.0e-3
-    assert np.percentile(cpu, 99) < 4.0e-3
+    wall, cpu = _step_times(BalanceController(ROBOT, small_library), 1000, reference_time)
+    assert wall < 120.0 and cpu < 240.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference steps"
 
 
-def _step_times(ctrl, steps):
-    """Wall and thread-CPU times [s] of ``steps`` closed-loop steps on a 15 N head push."""
+def _step_times(ctrl, steps, reference_time):
+    """Median wall and p99 thread-CPU time of closed-loop steps on a 15 N head push.
+
+    Returns both in reference steps (tests/conftest.py), the reference timed
+    before and after the ``steps`` steps (the slower of the two).
+    """
     sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
     z = sim.reset()
     wall, cpu = [], []
+    before = reference_time()
     with quiet_gc():
         for _ in range(steps):
             c0, t0 = time.thread_time(), time.perf_counter()
@@ -300,7 +306,8 @@ def _step_times(ctrl, steps):
             wall.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
             z = sim.apply(u)
-    return wall, cpu
+    unit = max(before, reference_time())
+    return np.median(wall) / unit, np.percentile(cpu, 99) / unit
 
 
 PAPER_SCENARIOS = {

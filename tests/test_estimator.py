@@ -417,19 +417,24 @@ def test_garbage_measurements_never_escape():
         np.linalg.cholesky(P)  # raises unless positive definite
 
 
-def test_step_time_guard():
-    """Guard only (5x the ~100 us measured); the figure is in benchmarks/bench_estimator.py."""
+def test_step_time_guard(reference_time):
+    """Guard only: 20 reference steps (tests/conftest.py), about 3x the 6.6 measured.
+
+    The figure in seconds is benchmarks/bench_estimator.py's.
+    """
     ekf = Ekf(ROBOT)
     rest = np.array([0.0, 0.0, 0.0, ROBOT.total_mass * ROBOT.g])
     zs = rest + SIGMA * np.random.default_rng(9).standard_normal((500, 4))
     u = np.zeros(2)
     times = []
+    before = reference_time()
     for z in zs:
         t0 = time.perf_counter()
         est = ekf.step(u, z)
         times.append(time.perf_counter() - t0)
+    unit = max(before, reference_time())
     assert est.resets == 0 and est.used.all()
-    assert np.median(times) < 500e-6
+    assert np.median(times) < 20.0 * unit, f"{np.median(times) / unit:.1f} reference steps"
 
 
 # ------------------------------------------- the multiple-model estimator

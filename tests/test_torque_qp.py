@@ -244,8 +244,9 @@ def test_bad_input_gives_a_finite_torque_inside_the_box(u_des, x, p, r):
         check_limits(res.u, x, p, min(r, ROBOT.head))
 
 
-def test_warm_started_solves_track_a_moving_target():
+def test_warm_started_solves_track_a_moving_target(reference_time):
     """Each warm-started answer is the cold answer (proxsuite's stale warm start is caught)."""
+    before = reference_time()
     qp = TorqueQP(ROBOT)
     rng = np.random.default_rng(5)
     x = np.array([0.05, 0.2, 0.1, -0.2])
@@ -261,8 +262,9 @@ def test_warm_started_solves_track_a_moving_target():
         assert np.allclose(res.u, cold.u, atol=1e-5), k
         check_limits(res.u, x, 20.0, ROBOT.head)
     assert qp.fallbacks == 0
-    # Guard with wide headroom: the whole controller step's goal is 0.5 ms p99.
-    assert np.median(times) < 0.5e-3
+    # Guard: 20 reference steps (tests/conftest.py), about 2.5x the 7.8 measured.
+    unit = max(before, reference_time())
+    assert np.median(times) < 20.0 * unit, f"{np.median(times) / unit:.1f} reference steps"
 
 
 def test_rejects_a_margin_wider_than_the_sole():
