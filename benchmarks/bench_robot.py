@@ -1,4 +1,4 @@
-"""Robot model timings: one discrete step, a step with all its Jacobians, the ankle force.
+"""Robot model timings: a discrete step, with its Jacobians, the RK4 prediction, the ankle force.
 
 Run: python benchmarks/bench_robot.py
 """
@@ -17,6 +17,10 @@ def main(runs: int = 20000) -> None:
     rows = [
         ("step", measure(lambda: robot.step(x, u, p, r), runs)),
         ("step + all Jacobians", measure(lambda: robot.step_derivatives(x, u, p, r), runs)),
+        (
+            "RK4 prediction + Jacobians",
+            measure(lambda: robot.predict_derivatives(x, u, p, r), runs),
+        ),
         ("ankle force", measure(lambda: robot.ankle_force(x, u, p, r), runs)),
         (
             "ankle force + Jacobians",

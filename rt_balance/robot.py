@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+import numba
 import numpy as np
 import pinocchio as pin
 import proxsuite
@@ -225,7 +226,8 @@ class Robot:
         self._step_offset[: self.nq, self.nq : self.nx] = self.T * np.eye(self.nq)
         self._step_offset[self.nq :, self.nq : self.nx] = np.eye(self.nq)
         self._base = self.model.jointPlacements[1].translation[::2].tolist()
-        self._lengths = self.lengths.tolist()
+        # The kernels' chain: the first joint's (x, z) [m], then every link's length [m].
+        self._chain = np.concatenate((self._base, self.lengths)).astype(float)
 
     # ------------------------------------------------------------------ building
 
@@ -353,37 +355,18 @@ class Robot:
             dc_x/dq_i = o_iz - c_z          tau_push = p dc_x/dq
             d tau_i/dq_j = p (o_max(i,j),x - c_x)      d tau_i/dr = -p cos phi_k
 
-        Plain floats: for a handful of joints they are several times faster than
-        small numpy arrays.
+        Compiled (:func:`_push_kernel`): for a handful of joints the interpreter's
+        overhead is most of the cost.
 
         Returns:
             tau: (nq,) ``J_c^T F`` [N m];
             w: (nq, nq + 2) ``[d tau/dq | d tau/dp | d tau/dr]``.
 
         """
-        k = self.push_link
-        ox, oz = [self._base[0]], [self._base[1]]
-        phi = 0.0
-        angles = q.tolist()
-        for j in range(k + 1):
-            phi += angles[j]
-            s, c = math.sin(phi), math.cos(phi)
-            length = self._lengths[j] if j < k else r
-            ox.append(ox[-1] - length * s)
-            oz.append(oz[-1] + length * c)
-        cx, cz = ox[-1], oz[-1]
         n = self.nq
-        tau = [0.0] * n
-        w = [[0.0] * (n + 2) for _ in range(n)]
-        for i in range(k + 1):
-            row = w[i]
-            jx = oz[i] - cz
-            tau[i] = p * jx
-            row[n] = jx
-            row[n + 1] = -p * c
-            for j in range(k + 1):
-                row[j] = p * (ox[max(i, j)] - cx)
-        return np.array(tau), np.array(w)
+        tau, w = np.empty(n), np.empty((n, n + 2))
+        _push_kernel(q, float(p), float(r), self._chain, self.push_link, tau, w)
+        return tau, w
 
     def _push_torque(self, q: np.ndarray, p: float, r: float) -> np.ndarray:
         """Generalised force ``J_c^T F`` (nq,) [N m] of the push alone (see :meth:`_push_terms`).
@@ -391,15 +374,9 @@ class Robot:
         Only the joints' heights enter, ``tau_i = p (o_iz - c_z)``: the cheap
         version for a rollout, which needs no derivative.
         """
-        k = self.push_link
-        oz = [self._base[1]]
-        phi = 0.0
-        angles = q.tolist()
-        for j in range(k + 1):
-            phi += angles[j]
-            oz.append(oz[-1] + (self._lengths[j] if j < k else r) * math.cos(phi))
-        cz = oz[-1]
-        return np.array([p * (oz[i] - cz) for i in range(k + 1)] + [0.0] * (self.nq - k - 1))
+        tau = np.empty(self.nq)
+        _push_torque_kernel(q, float(p), float(r), self._chain, self.push_link, tau)
+        return tau
 
     def _push_terms_batch(
         self, q: np.ndarray, p: np.ndarray, r: np.ndarray
@@ -417,7 +394,7 @@ class Robot:
         phi = np.cumsum(q[:, : k + 1], axis=1)
         sin, cos = np.sin(phi), np.cos(phi)
         lengths = np.empty((N, k + 1))
-        lengths[:, :k] = self._lengths[:k]
+        lengths[:, :k] = self.lengths[:k]
         lengths[:, k] = r
         ox = np.zeros((N, k + 2))
         oz = np.zeros((N, k + 2))
@@ -492,9 +469,10 @@ class Robot:
         nq = self.nq
         q = x[:nq]
         tau_p, w = self._push_terms(q, p, r)
-        a_q, a_v, minv = pin.computeABADerivatives(self.model, self.data, q, x[nq:], u + tau_p)
-        pw = minv @ w
-        jac = np.concatenate((a_q + pw[:, :nq], a_v, minv, pw[:, nq:]), axis=1)
+        tau_p += u
+        a_q, a_v, minv = pin.computeABADerivatives(self.model, self.data, q, x[nq:], tau_p)
+        jac = np.empty((nq, self.nx + self.nu + 2))
+        _accel_jacobian_kernel(a_q, a_v, minv, w, jac)
         return self.data.ddq.copy(), jac
 
     def step_derivatives(
@@ -508,13 +486,15 @@ class Robot:
         """
         self._check_state(x, u, p, r)
         a, jac_a = self._accel_derivatives(x, u, p, r)
-        v_next = x[self.nq :] + self.T * a
-        return self._euler_step(np.concatenate((x[: self.nq] + self.T * v_next, v_next)), jac_a)
+        x_next = np.empty(self.nx)
+        _euler_state_kernel(x, a, self.T, x_next)
+        return self._euler_step(x_next, jac_a)
 
     def _euler_step(self, x_next: np.ndarray, jac_a: np.ndarray) -> StepDerivatives:
         """``x_next`` (nx,) with the Euler step's Jacobians from the accelerations' ``jac_a``."""
         nx, nu = self.nx, self.nu
-        jac = self._step_offset + self._step_scale * np.concatenate((jac_a, jac_a))
+        jac = np.empty((nx, jac_a.shape[1]))
+        _euler_jacobian_kernel(jac_a, self.T, jac)
         return StepDerivatives(
             x_next, jac[:, :nx], jac[:, nx : nx + nu], jac[:, nx + nu], jac[:, nx + nu + 1]
         )
@@ -540,18 +520,20 @@ class Robot:
         """
         self._check_state(x, u, p, r)
         nq, h = self.nq, self.T
+        model, data = self.model, self.data
         a, jac_a = self._accel_derivatives(x, u, p, r)
-
-        def rate(s: np.ndarray) -> np.ndarray:
-            q = s[:nq]
-            tau = u + self._push_torque(q, p, r) if p else u
-            return np.concatenate((s[nq:], pin.aba(self.model, self.data, q, s[nq:], tau)))
-
-        k1 = np.concatenate((x[nq:], a))
-        k2 = rate(x + 0.5 * h * k1)
-        k3 = rate(x + 0.5 * h * k2)
-        k4 = rate(x + h * k3)
-        return self._euler_step(x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4), jac_a)
+        rates = np.empty((4, self.nx))
+        rates[0, :nq] = x[nq:]
+        rates[0, nq:] = a
+        s, tau = np.empty(self.nx), np.empty(nq)
+        p, r = float(p), float(r)
+        for i, c in enumerate((0.5 * h, 0.5 * h, h)):
+            _rk4_stage_kernel(x, rates[i], c, u, p, r, self._chain, self.push_link, s, tau)
+            rates[i + 1, :nq] = s[nq:]
+            rates[i + 1, nq:] = pin.aba(model, data, s[:nq], s[nq:], tau)
+        x_next = np.empty(self.nx)
+        _rk4_sum_kernel(x, rates, h, x_next)
+        return self._euler_step(x_next, jac_a)
 
     # --------------------------------------------------------------- ankle force
 
@@ -583,11 +565,11 @@ class Robot:
         _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(
             self.model, self.data, x[:nq], x[nq:], a
         )
-        jac = h_a[:3:2] @ jac_a
-        jac[:, :nq] += h_q[:3:2]
-        jac[:, nq:nx] += h_v[:3:2]
-        jac[0, -2] -= 1.0
-        f = self.data.dhg.linear[::2] + np.array([-p, self.total_mass * self.g])
+        jac = np.empty((2, jac_a.shape[1]))
+        f = np.empty(2)
+        _force_kernel(
+            h_q, h_v, h_a, jac_a, self.data.dhg.linear, float(p), self.total_mass * self.g, f, jac
+        )
         return AnkleForceDerivatives(
             f,
             jac[:, :nx],
@@ -870,3 +852,175 @@ def _check_chain(model: pin.Model, where: str) -> None:
         raise RobotModelError(f"{where}: every joint needs positive velocity and effort limits.")
     if any(model.inertias[j].mass <= 0.0 for j in range(1, model.njoints)):
         raise RobotModelError(f"{where}: every moving link needs a positive mass.")
+
+
+# ------------------------------------------------------------ compiled kernels
+#
+# The numerical glue around the Pinocchio calls of the per-step methods, for
+# any number of joints. A handful of joints makes each NumPy operation cost its
+# call overhead, not its arithmetic: these replace a few dozen of them per call.
+
+
+@numba.njit(cache=True)
+def _chain_points(
+    q: np.ndarray, r: float, chain: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Joints ``o_0..o_k`` and the push point ``c = o_{k+1}``: x and z (k + 2,) [m], cos phi_k.
+
+    ``chain`` (2 + nq,): the first joint's (x, z) [m], then the links' lengths
+    [m]; ``k``: the pushed link, pushed ``r`` [m] above its joint.
+    """
+    ox, oz = np.empty(k + 2), np.empty(k + 2)
+    ox[0], oz[0] = chain[0], chain[1]
+    phi, c = 0.0, 1.0
+    for j in range(k + 1):
+        phi += q[j]
+        c = math.cos(phi)
+        length = chain[2 + j] if j < k else r
+        ox[j + 1] = ox[j] - length * math.sin(phi)
+        oz[j + 1] = oz[j] + length * c
+    return ox, oz, c
+
+
+@numba.njit(cache=True)
+def _push_kernel(
+    q: np.ndarray, p: float, r: float, chain: np.ndarray, k: int, tau: np.ndarray, w: np.ndarray
+) -> None:
+    """Fill ``tau`` (nq,) and ``w`` (nq, nq + 2) of :meth:`Robot._push_terms`."""
+    n = q.shape[0]
+    ox, oz, c = _chain_points(q, r, chain, k)
+    tau[:] = 0.0
+    w[:, :] = 0.0
+    for i in range(k + 1):
+        jx = oz[i] - oz[k + 1]
+        tau[i] = p * jx
+        w[i, n] = jx
+        w[i, n + 1] = -p * c
+        for j in range(k + 1):
+            w[i, j] = p * (ox[max(i, j)] - ox[k + 1])
+
+
+@numba.njit(cache=True)
+def _push_torque_kernel(
+    q: np.ndarray, p: float, r: float, chain: np.ndarray, k: int, tau: np.ndarray
+) -> None:
+    """Fill ``tau`` (nq,) with the push's ``J_c^T F`` alone, ``tau_i = p (o_iz - c_z)``."""
+    _, oz, _ = _chain_points(q, r, chain, k)
+    tau[:] = 0.0
+    for i in range(k + 1):
+        tau[i] = p * (oz[i] - oz[k + 1])
+
+
+@numba.njit(cache=True)
+def _accel_jacobian_kernel(
+    a_q: np.ndarray, a_v: np.ndarray, minv: np.ndarray, w: np.ndarray, jac: np.ndarray
+) -> None:
+    """``jac`` (nv, nx + nu + 2) = ``[a_q + Minv w_q | a_v | Minv | Minv w_p | Minv w_r]``.
+
+    Pinocchio's ABA derivatives (each (nv, nv)) with the push's terms ``w``
+    (nq, nq + 2) of :meth:`Robot._push_terms` chained through ``M^-1``.
+    """
+    n = a_q.shape[0]
+    for i in range(n):
+        for j in range(n):
+            jac[i, j] = a_q[i, j]
+            jac[i, n + j] = a_v[i, j]
+            jac[i, 2 * n + j] = minv[i, j]
+        for col in range(n + 2):
+            acc = 0.0
+            for m in range(n):
+                acc += minv[i, m] * w[m, col]
+            if col < n:
+                jac[i, col] += acc
+            else:
+                jac[i, 2 * n + col] = acc
+
+
+@numba.njit(cache=True)
+def _euler_state_kernel(x: np.ndarray, a: np.ndarray, h: float, x_next: np.ndarray) -> None:
+    """Eq. (2): ``v+ = v + h a``, ``q+ = q + h v+`` into ``x_next`` (nx,)."""
+    n = a.shape[0]
+    for i in range(n):
+        v = x[n + i] + h * a[i]
+        x_next[n + i] = v
+        x_next[i] = x[i] + h * v
+
+
+@numba.njit(cache=True)
+def _euler_jacobian_kernel(jac_a: np.ndarray, h: float, jac: np.ndarray) -> None:
+    """The Euler step's Jacobian (nx, width) from the accelerations' ``jac_a`` (nv, width).
+
+    ``dv+/d. = h da/d. (+ I for v)`` and ``dq+/d. = dq/d. + h dv+/d.``.
+    """
+    n, width = jac_a.shape
+    for i in range(n):
+        for col in range(width):
+            jac[i, col] = h * h * jac_a[i, col]
+            jac[n + i, col] = h * jac_a[i, col]
+        jac[i, i] += 1.0
+        jac[i, n + i] += h
+        jac[n + i, n + i] += 1.0
+
+
+@numba.njit(cache=True)
+def _rk4_stage_kernel(
+    x: np.ndarray,
+    rate: np.ndarray,
+    c: float,
+    u: np.ndarray,
+    p: float,
+    r: float,
+    chain: np.ndarray,
+    k: int,
+    s: np.ndarray,
+    tau: np.ndarray,
+) -> None:
+    """An RK4 stage's point ``s = x + c rate`` (nx,) and its torque ``u + J_c^T F`` (nq,)."""
+    for i in range(x.shape[0]):
+        s[i] = x[i] + c * rate[i]
+    _push_torque_kernel(s[: u.shape[0]], p, r, chain, k, tau)
+    for i in range(u.shape[0]):
+        tau[i] += u[i]
+
+
+@numba.njit(cache=True)
+def _rk4_sum_kernel(x: np.ndarray, rates: np.ndarray, h: float, x_next: np.ndarray) -> None:
+    """``x_next = x + h/6 (k1 + 2 k2 + 2 k3 + k4)`` from the stage rates (4, nx)."""
+    for i in range(x.shape[0]):
+        x_next[i] = x[i] + (h / 6.0) * (
+            rates[0, i] + 2.0 * (rates[1, i] + rates[2, i]) + rates[3, i]
+        )
+
+
+@numba.njit(cache=True)
+def _force_kernel(
+    h_q: np.ndarray,
+    h_v: np.ndarray,
+    h_a: np.ndarray,
+    jac_a: np.ndarray,
+    hdot: np.ndarray,
+    p: float,
+    weight: float,
+    f: np.ndarray,
+    jac: np.ndarray,
+) -> None:
+    """The ankle force ``f`` (2,) [N] and its Jacobian ``jac`` (2, nx + nu + 2).
+
+    ``f = hdot_lin(x, z) - (p, 0) + (0, m g)``: the centroidal derivatives
+    ``h_q, h_v, h_a`` (6, nv) chained with the accelerations' ``jac_a``
+    (nv, nx + nu + 2); ``hdot`` (3,) the rate of the linear momentum [N].
+    """
+    n, width = jac_a.shape
+    for row in range(2):
+        src = 2 * row
+        for col in range(width):
+            acc = 0.0
+            for m in range(n):
+                acc += h_a[src, m] * jac_a[m, col]
+            jac[row, col] = acc
+        for j in range(n):
+            jac[row, j] += h_q[src, j]
+            jac[row, n + j] += h_v[src, j]
+    jac[0, width - 2] -= 1.0
+    f[0] = hdot[0] - p
+    f[1] = hdot[2] + weight

@@ -262,51 +262,50 @@ def test_optimal_controller_holds_a_pulse():
     assert ctrl.last.traj == 1
 
 
-def test_controller_step_time(small_library, reference_time):
+def test_controller_step_time(small_library, yardstick):
     """Guard with headroom: the goal (benchmarks/bench_controller.py) is p99 <= 0.5 ms.
 
     2000 closed-loop steps with the paper's EKF, inside quiet_gc as in the loop.
     The wall-time median and the p99 of the thread's CPU time are guarded in
-    reference steps (tests/conftest.py): 50 and 100, about 2.5x the 17-19 and
-    25-35 measured. On a shared 2-core machine a wall-time p99 measures the
+    reference workloads (tests/conftest.py): 35 and 80, about 2.5x the 13-14 and
+    30-34 measured. On a shared 2-core machine a wall-time p99 measures the
     other jobs' time slices as much as the step (the benchmark reports it). The
     default estimator (the IMM, four EKFs) has its own guard below.
     """
     ctrl = BalanceController(ROBOT, small_library, estimator=Ekf(ROBOT))
-    wall, cpu = _step_times(ctrl, 2000, reference_time)
-    assert wall < 50.0 and cpu < 100.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference steps"
+    wall, cpu = _step_times(ctrl, 2000, yardstick)
+    assert wall < 35.0 and cpu < 80.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
 
 
-def test_default_controller_step_time(small_library, reference_time):
+def test_default_controller_step_time(small_library, yardstick):
     """Guard for the default controller (IMM estimator): it misses the 0.5 ms p99 goal.
 
     Four EKF modes cost about five times the single EKF (benchmarks/
-    bench_estimator.py); median and CPU p99 are guarded at 120 and 240
-    reference steps, about 2.5x the 40-45 and 50-75 measured: a gross
+    bench_estimator.py); median and CPU p99 are guarded at 80 and 140
+    reference workloads, about 3x the 27-28 and 43-53 measured: a gross
     regression fails, the goal itself is the benchmark's.
     """
-    wall, cpu = _step_times(BalanceController(ROBOT, small_library), 1000, reference_time)
-    assert wall < 120.0 and cpu < 240.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference steps"
+    wall, cpu = _step_times(BalanceController(ROBOT, small_library), 1000, yardstick)
+    assert wall < 80.0 and cpu < 140.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
 
 
-def _step_times(ctrl, steps, reference_time):
+def _step_times(ctrl, steps, yardstick):
     """Median wall and p99 thread-CPU time of closed-loop steps on a 15 N head push.
 
-    Returns both in reference steps (tests/conftest.py), the reference timed
-    before and after the ``steps`` steps (the slower of the two).
+    Returns both in reference workloads (tests/conftest.py), timed between the steps.
     """
     sim = SimulatedRobot(ROBOT, PushProfile.constant(15.0, HEAD), seed=0)
     z = sim.reset()
     wall, cpu = [], []
-    before = reference_time()
     with quiet_gc():
         for _ in range(steps):
             c0, t0 = time.thread_time(), time.perf_counter()
             u = ctrl.step(z)
             wall.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
+            yardstick.tick()
             z = sim.apply(u)
-    unit = max(before, reference_time())
+    unit = yardstick.unit
     return np.median(wall) / unit, np.percentile(cpu, 99) / unit
 
 

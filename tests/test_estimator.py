@@ -417,8 +417,8 @@ def test_garbage_measurements_never_escape():
         np.linalg.cholesky(P)  # raises unless positive definite
 
 
-def test_step_time_guard(reference_time):
-    """Guard only: 20 reference steps (tests/conftest.py), about 3x the 6.6 measured.
+def test_step_time_guard(yardstick):
+    """Guard only: 20 reference workloads (tests/conftest.py), 3x the 6.7 measured.
 
     The figure in seconds is benchmarks/bench_estimator.py's.
     """
@@ -427,14 +427,14 @@ def test_step_time_guard(reference_time):
     zs = rest + SIGMA * np.random.default_rng(9).standard_normal((500, 4))
     u = np.zeros(2)
     times = []
-    before = reference_time()
     for z in zs:
         t0 = time.perf_counter()
         est = ekf.step(u, z)
         times.append(time.perf_counter() - t0)
-    unit = max(before, reference_time())
+        yardstick.tick()
     assert est.resets == 0 and est.used.all()
-    assert np.median(times) < 20.0 * unit, f"{np.median(times) / unit:.1f} reference steps"
+    ratio = np.median(times) / yardstick.unit
+    assert ratio < 20.0, f"{ratio:.1f} reference workloads"
 
 
 # ------------------------------------------- the multiple-model estimator

@@ -244,9 +244,8 @@ def test_bad_input_gives_a_finite_torque_inside_the_box(u_des, x, p, r):
         check_limits(res.u, x, p, min(r, ROBOT.head))
 
 
-def test_warm_started_solves_track_a_moving_target(reference_time):
+def test_warm_started_solves_track_a_moving_target(yardstick):
     """Each warm-started answer is the cold answer (proxsuite's stale warm start is caught)."""
-    before = reference_time()
     qp = TorqueQP(ROBOT)
     rng = np.random.default_rng(5)
     x = np.array([0.05, 0.2, 0.1, -0.2])
@@ -257,14 +256,15 @@ def test_warm_started_solves_track_a_moving_target(reference_time):
         t0 = time.perf_counter()
         res = qp.solve(u_des, x, 20.0, ROBOT.head, np.zeros(2))
         times.append(time.perf_counter() - t0)
+        yardstick.tick()
         cold = TorqueQP(ROBOT).solve(u_des, x, 20.0, ROBOT.head, np.zeros(2))
         assert res.status == "solved" and not res.fallback
         assert np.allclose(res.u, cold.u, atol=1e-5), k
         check_limits(res.u, x, 20.0, ROBOT.head)
     assert qp.fallbacks == 0
-    # Guard: 20 reference steps (tests/conftest.py), about 2.5x the 7.8 measured.
-    unit = max(before, reference_time())
-    assert np.median(times) < 20.0 * unit, f"{np.median(times) / unit:.1f} reference steps"
+    # Guard: 20 reference workloads (tests/conftest.py), 3x the 6.3 measured.
+    ratio = np.median(times) / yardstick.unit
+    assert ratio < 20.0, f"{ratio:.1f} reference workloads"
 
 
 def test_rejects_a_margin_wider_than_the_sole():
