@@ -74,6 +74,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from rt_balance.estimator import Estimate, SensorScreen, chi2_quantile, step_arguments
@@ -203,7 +204,6 @@ class PushImm:
         np.fill_diagonal(self._pi, 1.0 - s.switch if n > 1 else 1.0)
         self._onset = chi2_quantile(s.onset_probability, self.nz)
         self._gate1 = chi2_quantile(s.gate_probability, 1)
-        self._eye = np.eye(nm)
         self._predict = robot.predict_derivatives if s.rk4 else robot.step_derivatives
         self._F = np.repeat(np.eye(nm)[None], n, axis=0)
         self._Hs = np.zeros((n, self.nz, nm))
@@ -277,37 +277,28 @@ class PushImm:
     def _filter(
         self, u: np.ndarray, z: np.ndarray, usable: np.ndarray
     ) -> tuple[float, np.ndarray, np.ndarray, int]:
-        """Mix, predict, test for an onset, gate and update every mode; batched over modes.
+        """Mix, predict, test for an onset, gate and update every mode.
 
-        Only the robot calls go mode by mode; the covariance algebra runs on
-        (modes, ny, ny) stacks.
+        The robot calls go mode by mode; the covariance algebra runs in the
+        compiled kernels below, on (modes, ny, ny) stacks.
         """
-        robot, nq, nx = self.robot, self.nq, self.nx
-        r_max = self.r_max
-        # IMM mixing.
-        c = self._pi.T @ self._mu
-        W = self._pi * self._mu[:, None] / c[None, :]
-        ys = W.T @ self._ys
-        dy = self._ys[None, :, :] - ys[:, None, :]
-        Ps = np.einsum("ij,ikl->jkl", W, self._Ps) + np.einsum("ij,jik,jil->jkl", W, dy, dy)
+        robot, nq, nx, r_max = self.robot, self.nq, self.nx, self.r_max
+        n = len(self.locations)
+        ys, Ps, c = np.empty_like(self._ys), np.empty_like(self._Ps), np.empty(n)
+        _mix_kernel(self._pi, self._mu, self._ys, self._Ps, c, ys, Ps)
         # Prediction (eqs. 13, 15, 16).
         F = self._F
-        for j in range(len(ys)):
+        for j in range(n):
             y = ys[j]
             d = self._predict(y[:nx], u, y[nx], min(max(float(y[-1]), 0.0), r_max))
             F[j, :nx, :nx] = d.fx
             F[j, :nx, nx] = d.fp
             F[j, :nx, nx + 1] = d.fr
             ys[j, :nx] = d.x_next
-        Ps = F @ Ps @ F.transpose(0, 2, 1) + self.S
         # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
-        Pr = Ps[:, -1, :].copy()
-        s = Pr[:, -1] + self._anchor_var
-        ys += Pr * ((self.locations - ys[:, -1]) / s)[:, None]
-        g = Pr / np.sqrt(s)[:, None]
-        Ps -= g[:, :, None] * g[:, None, :]
+        _propagate_kernel(F, self.S, self.locations, self._anchor_var, ys, Ps)
         H, e = self._Hs, self._es
-        for j in range(len(ys)):
+        for j in range(n):
             y = ys[j]
             a = robot.ankle_force_derivatives(y[:nx], u, y[nx], min(max(float(y[-1]), 0.0), r_max))
             H[j, nq:, :nx] = a.dx
@@ -317,8 +308,10 @@ class PushImm:
         e[:, :nq] = z[:nq] - ys[:, :nq]
         e[:, ~usable] = 0.0
         idx = np.flatnonzero(usable)
-        best = float(_nis(Ps, H, self.T, e, idx).min()) if idx.size else 0.0
-        gated_mask = self._gate(c, Ps, H, e, usable)
+        nis = np.empty(n)
+        best = _nis_kernel(Ps, H, self.T, e, idx, nis) if idx.size else 0.0
+        gated_mask = np.zeros(self.nz, dtype=bool)
+        _gate_kernel(c, Ps, H, self.T, e, idx, self._gate1, gated_mask)
         if best > self._onset or gated_mask.any():
             # An onset: the push jumped. Open its variance in every mode. (A gate
             # alone rejected the ankle force of a push that grew past what an
@@ -327,56 +320,22 @@ class PushImm:
             self.onsets += 1
             logger.debug("push onset: best mode NIS %.1f, %d gated", best, gated_mask.sum())
             Ps[:, nx, nx] += self.settings.onset_std**2
-            gated_mask = self._gate(c, Ps, H, e, usable)
+            gated_mask[:] = False
+            _gate_kernel(c, Ps, H, self.T, e, idx, self._gate1, gated_mask)
         used = usable & ~gated_mask
         self._rejected = np.where(gated_mask, self._rejected + 1, 0)
         gated = int(gated_mask.sum())
         self.outliers += gated
-        idx = np.flatnonzero(used)
-        nis_out = 0.0
-        loglik = np.zeros(len(ys))
-        if idx.size:
-            Hu, eu = H[:, idx, :], e[:, idx]
-            T = self.T[np.ix_(idx, idx)]
-            PHt = Ps @ Hu.transpose(0, 2, 1)
-            Sn = Hu @ PHt + T
-            Sinv = np.linalg.inv(Sn)
-            K = PHt @ Sinv
-            w = np.einsum("jab,jb->ja", Sinv, eu)
-            ys = ys + np.einsum("jab,jb->ja", PHt, w)
-            A = self._eye - K @ Hu
-            Ps = A @ Ps @ A.transpose(0, 2, 1) + K @ T @ K.transpose(0, 2, 1)  # Joseph form
-            nis = np.einsum("ja,ja->j", eu, w)
-            sign, logdet = np.linalg.slogdet(Sn)
-            loglik = np.where(sign > 0, -0.5 * (nis + logdet), -math.inf)
-            nis_out = float(c @ nis)
-        Ps = 0.5 * (Ps + Ps.transpose(0, 2, 1))
-        ys, Ps = _onto_link(ys, Ps, r_max)
-        lw = np.log(np.maximum(c, 1e-300)) + loglik
-        lw -= lw.max()
-        mu = np.exp(lw)
-        mu = np.maximum(mu / mu.sum(), self.settings.mode_floor)
-        self._mu = mu / mu.sum()
-        self._ys, self._Ps = ys, Ps
+        mu = np.empty(n)
+        nis_out = _update_kernel(
+            ys, Ps, H, self.T, e, np.flatnonzero(used), c, r_max, self.settings.mode_floor, mu
+        )
+        if not math.isfinite(nis_out):
+            raise np.linalg.LinAlgError("an innovation covariance is not positive definite")
+        self._mu, self._ys, self._Ps = mu, ys, Ps
         if used[:nq].all():
             self._q_good = z[:nq].copy()
-        return nis_out, self._mu @ e, used, gated
-
-    def _gate(
-        self, c: np.ndarray, Ps: np.ndarray, H: np.ndarray, e: np.ndarray, usable: np.ndarray
-    ) -> np.ndarray:
-        """(nz,) bool, the usable components whose mode-combined innovation fails the gate.
-
-        Each component alone, ``e_mix_i^2 > gate1 s_mix_i`` with the mixture's
-        innovation ``e_mix = sum_j c_j e_j`` and variance ``s_mix = sum_j c_j
-        (H_j P_j H_j' + T + (e_j - e_mix)^2)_ii`` (c: the predicted mode
-        probabilities; Ps, H, e: the modes' (n, ny, ny), (n, nz, ny), (n, nz)).
-        """
-        if not usable.any():
-            return np.zeros(self.nz, dtype=bool)
-        e_mix = c @ e
-        spread = np.einsum("jab,jbc,jac->ja", H, Ps, H) + self.T.diagonal() + (e - e_mix) ** 2
-        return usable & (e_mix * e_mix > self._gate1 * (c @ spread))
+        return nis_out, mu @ e, used, gated
 
     def _diverged(self, result: tuple[float, np.ndarray, np.ndarray, int]) -> str | None:
         if self._rejected.max() >= self.settings.reinit_after:
@@ -429,27 +388,233 @@ class PushImm:
         )
 
 
-def _onto_link(ys: np.ndarray, Ps: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """The modes' estimates (n, ny) with ``r`` projected onto ``[0, r_max]`` along each covariance.
+# ------------------------------------------------------------ compiled kernels
+#
+# The IMM's covariance algebra on (modes, ny, ny) stacks: a few dozen NumPy
+# calls per step on 6 x 6 matrices cost their call overhead, not their
+# arithmetic. Loops over modes, rows and columns, in the notation of the
+# module docstring.
 
-    The estimate projection of constrained Kalman filtering (as the EKF's): ``x``
-    and ``p`` move with ``r`` as far as they are correlated with it.
+
+@numba.njit(cache=True)
+def _mix_kernel(
+    pi: np.ndarray,
+    mu: np.ndarray,
+    ys: np.ndarray,
+    Ps: np.ndarray,
+    c: np.ndarray,
+    ys0: np.ndarray,
+    Ps0: np.ndarray,
+) -> None:
+    """IMM mixing into ``c`` (n,), ``ys0`` (n, ny), ``Ps0`` (n, ny, ny).
+
+    ``c_j = sum_i pi_ij mu_i``, ``mu_i|j = pi_ij mu_i / c_j``, ``y_0j = sum_i
+    mu_i|j y_i``, ``P_0j = sum_i mu_i|j (P_i + (y_i - y_0j)(y_i - y_0j)')``.
     """
-    r = ys[:, -1]
-    excess = r - np.clip(r, 0.0, r_max)
-    out = (excess != 0.0) & (Ps[:, -1, -1] > 0.0)
-    if out.any():
-        ys = ys.copy()
-        ys[out] -= Ps[out, :, -1] * (excess[out] / Ps[out, -1, -1])[:, None]
-        ys[out, -1] = np.clip(r[out], 0.0, r_max)
-    return ys, Ps
+    n, ny = ys.shape
+    for j in range(n):
+        acc = 0.0
+        for i in range(n):
+            acc += pi[i, j] * mu[i]
+        c[j] = acc
+    for j in range(n):
+        ys0[j, :] = 0.0
+        Ps0[j, :, :] = 0.0
+        for i in range(n):
+            w = pi[i, j] * mu[i] / c[j]
+            for a in range(ny):
+                ys0[j, a] += w * ys[i, a]
+        for i in range(n):
+            w = pi[i, j] * mu[i] / c[j]
+            for a in range(ny):
+                da = ys[i, a] - ys0[j, a]
+                for b in range(ny):
+                    Ps0[j, a, b] += w * (Ps[i, a, b] + da * (ys[i, b] - ys0[j, b]))
 
 
-def _nis(
-    Ps: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray
-) -> np.ndarray:
-    """(n,) normalised innovation squared of each mode on the components ``idx``."""
-    Hu = H[:, idx, :]
-    Sn = Hu @ Ps @ Hu.transpose(0, 2, 1) + T[np.ix_(idx, idx)]
-    eu = e[:, idx]
-    return np.einsum("ja,ja->j", eu, np.linalg.solve(Sn, eu[:, :, None])[:, :, 0])
+@numba.njit(cache=True)
+def _propagate_kernel(
+    F: np.ndarray,
+    S: np.ndarray,
+    locations: np.ndarray,
+    anchor_var: float,
+    ys: np.ndarray,
+    Ps: np.ndarray,
+) -> None:
+    """``P <- F P F' + S`` (eq. 16) per mode, then the anchor ``r = r_j``, in place.
+
+    The anchor is a scalar update of variance ``anchor_var`` [m^2]; its Joseph
+    form reduces exactly to ``P - P_r P_r' / (P_rr + var)``.
+    """
+    n, ny = ys.shape
+    last = ny - 1
+    for j in range(n):
+        P = F[j] @ Ps[j] @ F[j].T + S
+        s = P[last, last] + anchor_var
+        gain = (locations[j] - ys[j, last]) / s
+        pr = P[last, :].copy()
+        for a in range(ny):
+            ys[j, a] += pr[a] * gain
+            for b in range(ny):
+                P[a, b] -= pr[a] * pr[b] / s
+        Ps[j] = P
+
+
+@numba.njit(cache=True)
+def _innovation_cov(
+    P: np.ndarray, H: np.ndarray, T: np.ndarray, idx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``P H_u'`` (ny, m) and ``H_u P H_u' + T_uu`` (m, m), ``H_u`` the rows ``idx`` of H."""
+    Hu = H[idx]
+    PHt = P @ Hu.T
+    Sn = Hu @ PHt
+    for k in range(idx.size):
+        for col in range(idx.size):
+            Sn[k, col] += T[idx[k], idx[col]]
+    return PHt, Sn
+
+
+@numba.njit(cache=True)
+def _cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Lower Cholesky factor of a small symmetric matrix; False if not positive definite."""
+    m = A.shape[0]
+    L = np.zeros((m, m))
+    for k in range(m):
+        for col in range(k + 1):
+            acc = A[k, col]
+            for t in range(col):
+                acc -= L[k, t] * L[col, t]
+            if col == k:
+                if not acc > 0.0:
+                    return L, False
+                L[k, k] = math.sqrt(acc)
+            else:
+                L[k, col] = acc / L[col, col]
+    return L, True
+
+
+@numba.njit(cache=True)
+def _cho_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A^-1 B`` (m, c) from the Cholesky factor ``L`` of ``A`` (m, m)."""
+    m = L.shape[0]
+    W = B.copy()
+    for k in range(m):
+        for t in range(k):
+            W[k] -= L[k, t] * W[t]
+        W[k] /= L[k, k]
+    for k in range(m - 1, -1, -1):
+        for t in range(k + 1, m):
+            W[k] -= L[t, k] * W[t]
+        W[k] /= L[k, k]
+    return W
+
+
+@numba.njit(cache=True)
+def _nis_kernel(
+    Ps: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray, nis: np.ndarray
+) -> float:
+    """Each mode's normalised innovation squared on the components ``idx``, into ``nis`` (n,).
+
+    Returns the smallest (``inf`` for a mode whose innovation covariance is
+    not positive definite).
+    """
+    best = math.inf
+    for j in range(Ps.shape[0]):
+        _, Sn = _innovation_cov(Ps[j], H[j], T, idx)
+        L, ok = _cholesky(Sn)
+        nis[j] = math.inf
+        if ok:
+            eu = e[j][idx].reshape(-1, 1)
+            nis[j] = np.sum(eu * _cho_solve(L, eu))
+        best = min(best, nis[j])
+    return best
+
+
+@numba.njit(cache=True)
+def _gate_kernel(
+    c: np.ndarray,
+    Ps: np.ndarray,
+    H: np.ndarray,
+    T: np.ndarray,
+    e: np.ndarray,
+    idx: np.ndarray,
+    gate1: float,
+    gated: np.ndarray,
+) -> None:
+    """Mark in ``gated`` (nz,) the components ``idx`` whose mixed innovation fails the gate.
+
+    Each component alone, ``e_mix_i^2 > gate1 s_mix_i`` with the mixture's
+    innovation ``e_mix = sum_j c_j e_j`` and variance ``s_mix = sum_j c_j
+    (H_j P_j H_j' + T + (e_j - e_mix)^2)_ii`` (c: the predicted mode
+    probabilities; Ps, H, e: the modes' (n, ny, ny), (n, nz, ny), (n, nz)).
+    """
+    n = Ps.shape[0]
+    for i in idx:
+        e_mix = 0.0
+        for j in range(n):
+            e_mix += c[j] * e[j, i]
+        s_mix = 0.0
+        for j in range(n):
+            d = e[j, i] - e_mix
+            s_mix += c[j] * (H[j, i] @ Ps[j] @ H[j, i] + T[i, i] + d * d)
+        gated[i] = e_mix * e_mix > gate1 * s_mix
+
+
+@numba.njit(cache=True)
+def _update_kernel(
+    ys: np.ndarray,
+    Ps: np.ndarray,
+    H: np.ndarray,
+    T: np.ndarray,
+    e: np.ndarray,
+    idx: np.ndarray,
+    c: np.ndarray,
+    r_max: float,
+    mode_floor: float,
+    mu: np.ndarray,
+) -> float:
+    """Eqs. (17)-(20) per mode on the components ``idx``, ``r`` onto the link, and ``mu``.
+
+    In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny): the Joseph form
+    ``(I - K H) P (I - K H)' + K T K'``, symmetrised; ``r`` projected onto
+    ``[0, r_max]`` along each covariance (the estimate projection of
+    constrained Kalman filtering, as the EKF's). The mode probabilities ``mu``
+    (n,) come from ``c`` and the innovations' likelihoods, floored at
+    ``mode_floor``. Returns the NIS mixed by ``c`` (``nan`` if an innovation
+    covariance is not positive definite; 0 with no component).
+    """
+    n, ny = ys.shape
+    last = ny - 1
+    loglik = np.zeros(n)
+    nis_out = 0.0
+    Tu = T[idx][:, idx]
+    for j in range(n):
+        P = Ps[j]
+        if idx.size:
+            Hu = H[j][idx]
+            PHt, Sn = _innovation_cov(P, H[j], T, idx)
+            L, ok = _cholesky(Sn)
+            if not ok:
+                return math.nan
+            eu = e[j][idx].reshape(-1, 1)
+            w = _cho_solve(L, eu)
+            K = _cho_solve(L, PHt.T.copy()).T
+            ys[j] += (PHt @ w)[:, 0]
+            A = np.eye(ny) - K @ Hu
+            P = A @ P @ A.T + K @ Tu @ K.T
+            nis = np.sum(eu * w)
+            loglik[j] = -0.5 * nis - np.sum(np.log(np.diag(L)))
+            nis_out += c[j] * nis
+        P = 0.5 * (P + P.T)
+        Ps[j] = P
+        r = ys[j, last]
+        bound = min(max(r, 0.0), r_max)
+        if r != bound and P[last, last] > 0.0:
+            ys[j] -= P[:, last] * ((r - bound) / P[last, last])
+            ys[j, last] = bound
+    for j in range(n):
+        loglik[j] += math.log(max(c[j], 1e-300))
+    w = np.exp(loglik - loglik.max())
+    w = np.maximum(w / w.sum(), mode_floor)
+    mu[:] = w / w.sum()
+    return nis_out

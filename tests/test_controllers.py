@@ -280,13 +280,13 @@ def test_controller_step_time(small_library, yardstick):
 def test_default_controller_step_time(small_library, yardstick):
     """Guard for the default controller (IMM estimator): it misses the 0.5 ms p99 goal.
 
-    Four EKF modes cost about five times the single EKF (benchmarks/
-    bench_estimator.py); median and CPU p99 are guarded at 80 and 140
-    reference workloads, about 3x the 27-28 and 43-53 measured: a gross
-    regression fails, the goal itself is the benchmark's.
+    Four EKF modes cost about three times the single EKF (benchmarks/
+    bench_estimator.py); median and CPU p99 are guarded at 60 and 80 reference
+    workloads, about 3x the 20 and 25 measured: a gross regression fails, the
+    goal itself is the benchmark's.
     """
     wall, cpu = _step_times(BalanceController(ROBOT, small_library), 1000, yardstick)
-    assert wall < 80.0 and cpu < 140.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
+    assert wall < 60.0 and cpu < 80.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
 
 
 def _step_times(ctrl, steps, yardstick):
