@@ -58,6 +58,7 @@ from typing import Literal
 
 import numpy as np
 
+from rt_balance.kalman import innovation_covariance, joseph_update, predict_anchored
 from rt_balance.robot import Robot
 
 __all__ = ["Ekf", "EkfSettings", "Estimate", "chi2_quantile", "paper_noise"]
@@ -317,7 +318,7 @@ class Ekf:
         self._gate_joint = [0.0] + [
             chi2_quantile(s.gate_probability, m) for m in range(1, self.nz + 1)
         ]
-        self._eye = np.eye(self.ny)
+        self._all = np.arange(self.nz)
         self._F = np.eye(self.ny)
         self._H = np.zeros((self.nz, self.ny))
         self._H[:nq, :nq] = np.eye(nq)
@@ -429,17 +430,11 @@ class Ekf:
         F[:nx, :nx] = d.fx
         F[:nx, nx] = d.fp
         F[:nx, nx + 1] = d.fr
-        P = F @ self._P @ F.T
-        P += self.S
         y = np.concatenate((d.x_next, y[nx:]))
-        # Pseudo-measurement r = r_prior: the Joseph form of a scalar update
-        # reduces exactly to P - P_r P_r' / (P_rr + var), symmetric by construction.
-        Pr = P[-1].copy()
-        s = Pr[-1] + self._r_var * (1.0 + (y[nx] / self.settings.r_prior_push) ** 2)
-        y += Pr * ((self.r_prior - y[-1]) / s)
-        g = Pr / math.sqrt(s)
-        P -= g[:, None] * g
-        self._y, self._P = y, P
+        # With the pseudo-measurement r = r_prior, weaker as the push grows.
+        var = self._r_var * (1.0 + (y[nx] / self.settings.r_prior_push) ** 2)
+        self._P = predict_anchored(F, self._P, self.S, y, self.r_prior, var)
+        self._y = y
         return None
 
     def _update(
@@ -474,9 +469,6 @@ class Ekf:
         h[:nq] = y[:nq]
         h[nq:] = a.f
         e = z - h
-        PHt = P @ H.T
-        Sn = H @ PHt
-        Sn += Tm
         all_usable = bool(usable.all())
         if not all_usable:
             e[~usable] = 0.0
@@ -484,6 +476,7 @@ class Ekf:
         gated = 0
         s = self.settings
         if gate and self._component_gate:
+            _, Sn = innovation_covariance(P, H, Tm, self._all)
             bad = e * e > self._gate1 * Sn.diagonal()
             if not all_usable:
                 bad &= usable
@@ -495,36 +488,23 @@ class Ekf:
             elif self._rejecting:
                 self._rejected[:] = 0
                 self._rejecting = False
-        if all_usable and not gated:
-            e_used = e
-        else:
-            idx = np.flatnonzero(used)
-            H, PHt, Sn, e_used = H[idx], PHt[:, idx], Sn[np.ix_(idx, idx)], e[idx]
-            Tm = Tm[np.ix_(idx, idx)]
-        m = e_used.shape[0]
+        idx = self._all if all_usable and not gated else np.flatnonzero(used)
         nis = 0.0
-        if m:
-            try:
-                Sinv = np.linalg.inv(Sn)
-            except np.linalg.LinAlgError:
+        if idx.size:
+            y_new, P_new, nis, _ = joseph_update(y, P, H, Tm, e, idx)
+            if not math.isfinite(nis):
                 return "the innovation covariance is singular", (0.0, e, used, gated)
-            w = Sinv @ e_used
-            nis = float(e_used @ w)
             if gate and s.gate == "joint":
-                if nis > self._gate_joint[m]:
+                if nis > self._gate_joint[idx.size]:
                     self._rejected += 1
-                    gated, m, nis = m, 0, 0.0
+                    gated, nis = idx.size, 0.0
                     used = np.zeros(self.nz, bool)
                 else:
                     self._rejected[:] = 0
-        if m:
-            K = PHt @ Sinv
-            y = y + PHt @ w
-            A = self._eye - K @ H
-            # Joseph form (I - K H) P (I - K H)' + K T K'.
-            P = A @ P @ A.T + K @ Tm @ K.T
-        P += P.T  # exactly symmetric, with or without an update
-        P *= 0.5
+            if used.any():
+                y, P = y_new, P_new
+        if not used.any():
+            P = 0.5 * (P + P.T)  # exactly symmetric without an update too
         r_new = float(y[nx + 1])
         if not 0.0 <= r_new <= self.r_max:
             # Project onto the link along the covariance (the estimate projection

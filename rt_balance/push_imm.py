@@ -78,6 +78,13 @@ import numba
 import numpy as np
 
 from rt_balance.estimator import Estimate, SensorScreen, chi2_quantile, step_arguments
+from rt_balance.kalman import (
+    cho_solve,
+    cholesky,
+    innovation_covariance,
+    joseph_update,
+    predict_anchored,
+)
 from rt_balance.robot import Robot
 
 __all__ = ["PushImm", "PushImmSettings"]
@@ -441,72 +448,9 @@ def _propagate_kernel(
     ys: np.ndarray,
     Ps: np.ndarray,
 ) -> None:
-    """``P <- F P F' + S`` (eq. 16) per mode, then the anchor ``r = r_j``, in place.
-
-    The anchor is a scalar update of variance ``anchor_var`` [m^2]; its Joseph
-    form reduces exactly to ``P - P_r P_r' / (P_rr + var)``.
-    """
-    n, ny = ys.shape
-    last = ny - 1
-    for j in range(n):
-        P = F[j] @ Ps[j] @ F[j].T + S
-        s = P[last, last] + anchor_var
-        gain = (locations[j] - ys[j, last]) / s
-        pr = P[last, :].copy()
-        for a in range(ny):
-            ys[j, a] += pr[a] * gain
-            for b in range(ny):
-                P[a, b] -= pr[a] * pr[b] / s
-        Ps[j] = P
-
-
-@numba.njit(cache=True)
-def _innovation_cov(
-    P: np.ndarray, H: np.ndarray, T: np.ndarray, idx: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """``P H_u'`` (ny, m) and ``H_u P H_u' + T_uu`` (m, m), ``H_u`` the rows ``idx`` of H."""
-    Hu = H[idx]
-    PHt = P @ Hu.T
-    Sn = Hu @ PHt
-    for k in range(idx.size):
-        for col in range(idx.size):
-            Sn[k, col] += T[idx[k], idx[col]]
-    return PHt, Sn
-
-
-@numba.njit(cache=True)
-def _cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Lower Cholesky factor of a small symmetric matrix; False if not positive definite."""
-    m = A.shape[0]
-    L = np.zeros((m, m))
-    for k in range(m):
-        for col in range(k + 1):
-            acc = A[k, col]
-            for t in range(col):
-                acc -= L[k, t] * L[col, t]
-            if col == k:
-                if not acc > 0.0:
-                    return L, False
-                L[k, k] = math.sqrt(acc)
-            else:
-                L[k, col] = acc / L[col, col]
-    return L, True
-
-
-@numba.njit(cache=True)
-def _cho_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``A^-1 B`` (m, c) from the Cholesky factor ``L`` of ``A`` (m, m)."""
-    m = L.shape[0]
-    W = B.copy()
-    for k in range(m):
-        for t in range(k):
-            W[k] -= L[k, t] * W[t]
-        W[k] /= L[k, k]
-    for k in range(m - 1, -1, -1):
-        for t in range(k + 1, m):
-            W[k] -= L[t, k] * W[t]
-        W[k] /= L[k, k]
-    return W
+    """``P <- F P F' + S`` (eq. 16) per mode, then the anchor ``r = r_j``, in place."""
+    for j in range(ys.shape[0]):
+        Ps[j] = predict_anchored(F[j], Ps[j], S, ys[j], locations[j], anchor_var)
 
 
 @numba.njit(cache=True)
@@ -520,12 +464,12 @@ def _nis_kernel(
     """
     best = math.inf
     for j in range(Ps.shape[0]):
-        _, Sn = _innovation_cov(Ps[j], H[j], T, idx)
-        L, ok = _cholesky(Sn)
+        _, Sn = innovation_covariance(Ps[j], H[j], T, idx)
+        L, ok = cholesky(Sn)
         nis[j] = math.inf
         if ok:
             eu = e[j][idx].reshape(-1, 1)
-            nis[j] = np.sum(eu * _cho_solve(L, eu))
+            nis[j] = np.sum(eu * cho_solve(L, eu))
         best = min(best, nis[j])
     return best
 
@@ -587,25 +531,17 @@ def _update_kernel(
     last = ny - 1
     loglik = np.zeros(n)
     nis_out = 0.0
-    Tu = T[idx][:, idx]
     for j in range(n):
         P = Ps[j]
         if idx.size:
-            Hu = H[j][idx]
-            PHt, Sn = _innovation_cov(P, H[j], T, idx)
-            L, ok = _cholesky(Sn)
-            if not ok:
+            y, P, nis, logdet = joseph_update(ys[j], P, H[j], T, e[j], idx)
+            if not math.isfinite(nis):
                 return math.nan
-            eu = e[j][idx].reshape(-1, 1)
-            w = _cho_solve(L, eu)
-            K = _cho_solve(L, PHt.T.copy()).T
-            ys[j] += (PHt @ w)[:, 0]
-            A = np.eye(ny) - K @ Hu
-            P = A @ P @ A.T + K @ Tu @ K.T
-            nis = np.sum(eu * w)
-            loglik[j] = -0.5 * nis - np.sum(np.log(np.diag(L)))
+            ys[j] = y
+            loglik[j] = -0.5 * (nis + logdet)
             nis_out += c[j] * nis
-        P = 0.5 * (P + P.T)
+        else:
+            P = 0.5 * (P + P.T)
         Ps[j] = P
         r = ys[j, last]
         bound = min(max(r, 0.0), r_max)

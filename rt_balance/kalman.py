@@ -1,0 +1,118 @@
+"""Compiled Kalman-filter algebra shared by the EKF and the IMM (small dense matrices).
+
+The filters' covariances are 6 x 6 for the paper's robot and the measurement
+has four components: each NumPy call on matrices that small costs its call
+overhead, not its arithmetic, and a filter step makes a few dozen of them.
+These numba kernels do a prediction's or an update's algebra in one call each.
+
+Notation as in :mod:`rt_balance.estimator`: ``y`` (ny,) the augmented state,
+``P`` (ny, ny) its covariance, ``H`` (nz, ny) the measurement Jacobian, ``T``
+(nz, nz) the measurement noise, ``e`` (nz,) the innovation, ``idx`` the
+indices of the measurement components used (m of them).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["cho_solve", "cholesky", "innovation_covariance", "joseph_update", "predict_anchored"]
+
+
+@numba.njit(cache=True)
+def predict_anchored(
+    F: np.ndarray, P: np.ndarray, S: np.ndarray, y: np.ndarray, target: float, var: float
+) -> np.ndarray:
+    """``F P F' + S`` (eq. 16), then a scalar pseudo-measurement of ``y[-1]``.
+
+    The pseudo-measurement ``y[-1] = target`` of variance ``var`` moves ``y``
+    (ny,) in place; its Joseph form reduces exactly to ``P - P_r P_r' / (P_rr +
+    var)`` with ``P_r`` the last row. Returns the new (ny, ny) covariance.
+    """
+    ny = y.shape[0]
+    last = ny - 1
+    Pn = F @ P @ F.T + S
+    s = Pn[last, last] + var
+    gain = (target - y[last]) / s
+    pr = Pn[last, :].copy()
+    for a in range(ny):
+        y[a] += pr[a] * gain
+        for b in range(ny):
+            Pn[a, b] -= pr[a] * pr[b] / s
+    return Pn
+
+
+@numba.njit(cache=True)
+def innovation_covariance(
+    P: np.ndarray, H: np.ndarray, T: np.ndarray, idx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``P H_u'`` (ny, m) and ``H_u P H_u' + T_uu`` (m, m), ``H_u`` the rows ``idx`` of H."""
+    Hu = H[idx]
+    PHt = P @ Hu.T
+    Sn = Hu @ PHt
+    for k in range(idx.size):
+        for col in range(idx.size):
+            Sn[k, col] += T[idx[k], idx[col]]
+    return PHt, Sn
+
+
+@numba.njit(cache=True)
+def cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Lower Cholesky factor of a small symmetric matrix; False if not positive definite."""
+    m = A.shape[0]
+    L = np.zeros((m, m))
+    for k in range(m):
+        for col in range(k + 1):
+            acc = A[k, col]
+            for t in range(col):
+                acc -= L[k, t] * L[col, t]
+            if col == k:
+                if not acc > 0.0:
+                    return L, False
+                L[k, k] = math.sqrt(acc)
+            else:
+                L[k, col] = acc / L[col, col]
+    return L, True
+
+
+@numba.njit(cache=True)
+def cho_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A^-1 B`` (m, c) from the Cholesky factor ``L`` of ``A`` (m, m)."""
+    m = L.shape[0]
+    W = B.copy()
+    for k in range(m):
+        for t in range(k):
+            W[k] -= L[k, t] * W[t]
+        W[k] /= L[k, k]
+    for k in range(m - 1, -1, -1):
+        for t in range(k + 1, m):
+            W[k] -= L[t, k] * W[t]
+        W[k] /= L[k, k]
+    return W
+
+
+@numba.njit(cache=True)
+def joseph_update(
+    y: np.ndarray, P: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Eqs. (17)-(20) on the components ``idx``: ``(y+, P+, NIS, log det S)``.
+
+    ``K = P H_u' S^-1`` with ``S = H_u P H_u' + T_uu``, ``y+ = y + K e_u`` and
+    the Joseph form ``P+ = (I - K H_u) P (I - K H_u)' + K T_uu K'``, made
+    exactly symmetric. The NIS is ``e_u' S^-1 e_u``. ``y`` and ``P`` are left
+    as they are; the NIS is ``nan`` when ``S`` is not positive definite.
+    """
+    ny = y.shape[0]
+    PHt, Sn = innovation_covariance(P, H, T, idx)
+    L, ok = cholesky(Sn)
+    if not ok:
+        return y.copy(), P.copy(), math.nan, math.nan
+    eu = e[idx].reshape(-1, 1)
+    w = cho_solve(L, eu)
+    K = cho_solve(L, PHt.T.copy()).T
+    A = np.eye(ny) - K @ H[idx]
+    Pn = A @ P @ A.T + K @ T[idx][:, idx] @ K.T
+    Pn = 0.5 * (Pn + Pn.T)
+    return y + (PHt @ w)[:, 0], Pn, np.sum(eu * w), 2.0 * np.sum(np.log(np.diag(L)))
