@@ -42,3 +42,31 @@ def test_papers_scenarios_keep_balance_with_estimation(library, name, seed):
     assert abs(summary.p_hat - p_true) <= 2.0
     if p_true:
         assert abs(summary.r_hat - r_true) <= 0.05
+
+
+# Backward constant head pushes (negative p), 5 s, as the README's held-push figures
+# are measured. The bisection over optimal trajectories recovers from 40.9 N; the
+# library holds 38.7 N with the true state (seed 0) but only 33.0 N with the
+# estimator: the estimate needs three steps to tell a backward push at the head
+# from a forward one low on the torso (+3.2, +14.3, -8.3 N for -36 N), and from the
+# state those steps leave no trajectory recovers from -38 N (the optimiser's
+# verdict), from -37 N one does. These guard today's figures, 1 N below them.
+BACKWARD_HELD_WITH_ESTIMATOR = -32.0
+BACKWARD_HELD_WITH_TRUTH = -38.0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_library_and_estimator_hold_a_backward_head_push(library, seed):
+    push = PushProfile.constant(BACKWARD_HELD_WITH_ESTIMATOR, HEAD)
+    ctrl = rb.BalanceController(ROBOT, library)
+    summary = run(SimulatedRobot(ROBOT, push, seed=seed), ctrl, 500, robot=ROBOT)
+    assert summary.balanced, f"fell at {summary.fell_at} s, {summary.reason}"
+    assert abs(summary.p_hat - BACKWARD_HELD_WITH_ESTIMATOR) <= 2.0
+    assert abs(summary.r_hat - HEAD) <= 0.05
+
+
+def test_library_on_the_true_state_holds_a_backward_head_push(library):
+    push = PushProfile.constant(BACKWARD_HELD_WITH_TRUTH, HEAD)
+    ctrl = rb.BalanceController(ROBOT, library, use_truth=True)
+    summary = run(SimulatedRobot(ROBOT, push, seed=0), ctrl, 500, robot=ROBOT)
+    assert summary.balanced, f"fell at {summary.fell_at} s, {summary.reason}"
