@@ -66,10 +66,13 @@ import functools
 import itertools
 import logging
 import math
+import operator
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+import pinocchio as pin
 import proxsuite
 
 from rt_balance.robot import Foot, Robot
@@ -140,11 +143,13 @@ def foot_rows(
 
     Returns:
         A (3, nu) and b (3,).
+
+    Raises:
+        ValueError: A shape, a non-finite value or a push off the link.
     """
-    d = robot.ankle_force_derivatives(x, u_prev, p, r)
-    f = d.f if f_offset is None else d.f + f_offset
-    A, b = _rows(robot.foot, f.tolist(), d.du.tolist(), _floats(u_prev), cop_margin)
-    return np.array(A), np.array(b)
+    prev = _floats(u_prev)
+    lin = _linearise(robot, np.asarray(x, dtype=float), prev, float(p), float(r))
+    return _row_arrays(robot.foot, lin.f, lin.du, prev, cop_margin, f_offset)
 
 
 def foot_rows_end(
@@ -165,21 +170,168 @@ def foot_rows_end(
 
     Returns:
         A (3, nu) and b (3,), rows as in :func:`foot_rows`.
+
+    Raises:
+        ValueError: A shape, a non-finite value or a push off the link.
     """
-    f, du = _end_force(robot, x, u_prev, p, r)
+    prev = _floats(u_prev)
+    x = np.asarray(x, dtype=float)
+    lin = _linearise(robot, x, prev, float(p), float(r))
+    f, du = _end_of_step(robot, x, prev, float(p), float(r), lin)
+    return _row_arrays(robot.foot, f, du, prev, cop_margin, f_offset)
+
+
+def _row_arrays(
+    foot: Foot,
+    f: list[float],
+    du: list[list[float]],
+    u_prev: list[float],
+    cop_margin: float,
+    f_offset: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_rows` as arrays A (3, nu) and b (3,), the force shifted by ``f_offset`` (2,) [N]."""
     if f_offset is not None:
-        f = f + f_offset
-    A, b = _rows(robot.foot, f.tolist(), du.tolist(), _floats(u_prev), cop_margin)
+        f = [v + o for v, o in zip(f, _floats(f_offset), strict=True)]
+    A, b = _rows(foot, f, du, u_prev, cop_margin)
     return np.array(A), np.array(b)
 
 
-def _end_force(
-    robot: Robot, x: np.ndarray, u_prev: np.ndarray, p: float, r: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ankle force (2,) [N] at ``x1 = f(x, u_prev)`` and its total derivative (2, nu) in u."""
-    step = robot.step_derivatives(x, u_prev, p, r)
-    d = robot.ankle_force_derivatives(step.x_next, u_prev, p, r)
-    return d.f, d.dx @ step.fu + d.du
+class _Linearisation(NamedTuple):
+    """The ankle force and the accelerations at a state, affine in u, as plain floats.
+
+    Attributes:
+        f: (2,) ankle force (f_x, f_z) [N] at the state with ``u_prev`` applied.
+        du: (2, nu) its slope df/du [N per N m], ``m J_com M^-1`` (rows x, z).
+        a: (nv,) joint accelerations [rad/s^2] with ``u_prev`` applied.
+        minv: (nv, nu) their slope ``M^-1``.
+        minv_array: The same ``M^-1`` as an array.
+    """
+
+    f: list[float]
+    du: list[list[float]]
+    a: list[float]
+    minv: list[list[float]]
+    minv_array: np.ndarray
+
+
+def _linearise(
+    robot: Robot, x: np.ndarray, u_prev: list[float], p: float, r: float
+) -> _Linearisation:
+    """The ankle force and the accelerations at ``(x, u_prev, p, r)``, affine in u.
+
+    What :meth:`Robot.ankle_force_derivatives` gives for ``f``, ``du``, ``a``
+    and ``minv``, from the same Pinocchio calls (ABA derivatives, then the
+    centroidal dynamics derivatives at those accelerations) without the
+    Jacobians in x, p and r that the rows do not use.
+
+    Args:
+        robot: The model. x: (nx,) state. u_prev: (nu,) torque [N m].
+        p, r: Push [N] and its location on the pushed link [m].
+
+    Raises:
+        ValueError: A shape, a non-finite value or a push off the link.
+    """
+    nq, nx = robot.nq, robot.nx
+    if x.shape != (nx,) or len(u_prev) != robot.nu:
+        raise ValueError(f"state must have shape ({nx},) and control ({robot.nu},).")
+    state = x.tolist()
+    if not math.isfinite(sum(state)):
+        raise ValueError("state is not finite.")
+    robot.check_push(p, r)
+    model, data = robot.model, robot.data
+    q, v = x[:nq], x[nq:]
+    tau, _ = _push_terms(robot, state, p, r, u_prev, slope=False)
+    minv = pin.computeABADerivatives(model, data, q, v, tau)[2].copy()
+    a = data.ddq.copy()
+    h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)[3]
+    du = h_a[:3:2].dot(minv).tolist()
+    return _Linearisation(_force(robot, p), du, a.tolist(), minv.tolist(), minv)
+
+
+def _end_of_step(
+    robot: Robot, x: np.ndarray, u_prev: list[float], p: float, r: float, lin: _Linearisation
+) -> tuple[list[float], list[list[float]]]:
+    """The ankle force (2,) [N] at ``x1 = f(x, u_prev)`` and its total derivative (2, nu) in u.
+
+    What :meth:`Robot.ankle_force_derivatives` at x1 chained with
+    :meth:`Robot.step_derivatives` at x give for :func:`foot_rows_end`:
+    ``df/dq dq1/du + df/dv dv1/du + df/du`` with ``dv1/du = T M^-1`` and
+    ``dq1/du = T^2 M^-1`` of the semi-implicit Euler step, the accelerations
+    ``a`` and ``M^-1`` at x taken from ``lin`` (:func:`_linearise` at the
+    same point).
+
+    Raises:
+        ValueError: The state at the end of the step is not finite.
+    """
+    nq, T = robot.nq, robot.T
+    state = x.tolist()
+    v1 = [vi + T * ai for vi, ai in zip(state[nq:], lin.a, strict=True)]
+    q1 = [qi + T * vi for qi, vi in zip(state[:nq], v1, strict=True)]
+    if not math.isfinite(sum(v1) + sum(q1)):
+        raise ValueError("the state at the end of the step is not finite.")
+    model, data = robot.model, robot.data
+    tau, w = _push_terms(robot, q1, p, r, u_prev, slope=True)
+    x1 = np.array(q1 + v1)
+    q, v = x1[:nq], x1[nq:]
+    minv = lin.minv_array
+    dx = np.concatenate((T * minv, minv)) * T  # dx1/du: (T^2 M^-1, T M^-1)
+    a_q, a_v, minv1 = pin.computeABADerivatives(model, data, q, v, tau)
+    # da1/du = [da1/dq | da1/dv] dx1/du + M1^-1, the push's d tau/dq in da1/dq.
+    da = np.concatenate((a_q + minv1.dot(w), a_v), axis=1).dot(dx) + minv1
+    a = data.ddq.copy()
+    _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)
+    # df1/du = [df1/dq | df1/dv] dx1/du + df1/da da1/du (rows x and z).
+    du = np.concatenate((h_q, h_v, h_a), axis=1)[:3:2].dot(np.concatenate((dx, da)))
+    return _force(robot, p), du.tolist()
+
+
+def _force(robot: Robot, p: float) -> list[float]:
+    """The ankle force (f_x, f_z) [N] from the momentum rate Pinocchio last computed.
+
+    ``f = hdot_lin - (p, 0) + (0, m g)`` as :meth:`Robot.ankle_force_derivatives`.
+    """
+    hdot = robot.data.dhg.linear.tolist()
+    return [hdot[0] - p, hdot[2] + robot.total_mass * robot.g]
+
+
+def _push_terms(
+    robot: Robot, q: list[float], p: float, r: float, u: list[float], slope: bool
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The joint torques ``u + J_c^T F`` (nq,) [N m] with the push, and ``d(J_c^T F)/dq``.
+
+    The conventions of :meth:`Robot._push_terms` (``F = (p, 0)`` horizontal in
+    the world at ``r`` along the pushed link ``k``): with the joints ``o_i``
+    and the push point ``c`` relative to the ankle, for joints ``i, j <= k``::
+
+        tau_i = p (o_iz - c_z)          d tau_i/dq_j = p (o_max(i,j),x - c_x)
+
+    Args:
+        robot: The model. q: (nq,) angles [rad] (more entries are ignored).
+        p, r: Push [N] and its location [m].
+        u: (nu,) torques [N m] the push torque is added to.
+        slope: Also return ``d tau/dq`` (nq, nq) [N m / rad] (else None).
+    """
+    k, n = robot.push_link, robot.nq
+    lengths = robot.lengths.tolist()
+    reach, heights = [0.0], [0.0]
+    phi = 0.0
+    for j in range(k + 1):
+        phi += q[j]
+        arm = lengths[j] if j < k else r
+        reach.append(reach[-1] - arm * math.sin(phi))
+        heights.append(heights[-1] + arm * math.cos(phi))
+    top = heights[-1]
+    tau = list(u)
+    for i in range(k + 1):
+        tau[i] += p * (heights[i] - top)
+    if not slope:
+        return np.array(tau), None
+    tip = reach[-1]
+    column = [p * (reach[j] - tip) for j in range(k + 1)]  # d tau_i/dq_j for j >= i
+    rest = [0.0] * (n - k - 1)
+    dtau = [[column[i]] * (i + 1) + column[i + 1 :] + rest for i in range(k + 1)]
+    dtau += [[0.0] * n for _ in rest]
+    return np.array(tau), np.array(dtau)
 
 
 def _floats(v: np.ndarray) -> list[float]:
@@ -197,8 +349,8 @@ def _finite(v: object, n: int) -> list[float] | None:
 
 
 def _dot(a: list[float], b: list[float]) -> float:
-    """Dot product of two short lists of floats."""
-    return sum([x * y for x, y in zip(a, b, strict=True)])
+    """Dot product of two short lists of floats (of the same length)."""
+    return sum(map(operator.mul, a, b))
 
 
 def _rows(
@@ -250,16 +402,29 @@ def joint_rows(
     Returns:
         A as 2 nq lists of nu floats, b as 2 nq floats.
     """
+    return _joint_rows(
+        robot, _floats(x), _floats(u_prev), _floats(a), np.asarray(minv).tolist(), brake, margin
+    )
+
+
+def _joint_rows(
+    robot: Robot,
+    x: list[float],
+    u_prev: list[float],
+    a: list[float],
+    minv: list[list[float]],
+    brake: float,
+    margin: float,
+) -> tuple[list[list[float]], list[float]]:
+    """:func:`joint_rows` with every argument as plain floats (x (nx,), minv nv lists of nu)."""
     nq, T = robot.nq, robot.T
-    a0, minv = a.tolist(), minv.tolist()
-    q, v = x[:nq].tolist(), x[nq:].tolist()
-    prev = _floats(u_prev)
+    q, v = x[:nq], x[nq:]
     bt = brake * T
     A: list[list[float]] = []
     b: list[float] = []
     for j in range(nq):
         row = minv[j]
-        offset = a0[j] - _dot(row, prev)  # a_j(u) = offset + row u
+        offset = a[j] - _dot(row, u_prev)  # a_j(u) = offset + row u
         room_low = q[j] - robot.q_lower[j] - margin
         room_high = robot.q_upper[j] - margin - q[j]
         v_low = bt - math.sqrt(bt * bt + 2.0 * brake * room_low) if room_low > 0.0 else 0.0
@@ -415,26 +580,24 @@ class TorqueQP:
             r_hat = min(max(float(r_hat), 0.0), self._r_max)
             x_hat = np.asarray(x_hat, dtype=float)
             p_hat = float(p_hat)
-            u_lin = np.array(prev)
-            d0 = robot.ankle_force_derivatives(x_hat, u_lin, p_hat, r_hat)
-            f0 = d0.f.tolist()
+            lin = _linearise(robot, x_hat, prev, p_hat, r_hat)
+            f0 = lin.f
             measured = None if f_measured is None else _finite(f_measured, 2)
             offset = None
             if measured is not None:
                 offset = [m - f for m, f in zip(measured, f0, strict=True)]
                 f0 = measured
-            A, b = _rows(robot.foot, f0, d0.du.tolist(), prev, self.cop_margin)
+            A, b = _rows(robot.foot, f0, lin.du, prev, self.cop_margin)
             if self.end_rows:
-                f_end, du_end = _end_force(robot, x_hat, u_lin, p_hat, r_hat)
-                f1 = f_end.tolist()
+                f1, du1 = _end_of_step(robot, x_hat, prev, p_hat, r_hat, lin)
                 if offset is not None:
                     f1 = [f + o for f, o in zip(f1, offset, strict=True)]
-                A1, b1 = _rows(robot.foot, f1, du_end.tolist(), prev, self.cop_margin)
+                A1, b1 = _rows(robot.foot, f1, du1, prev, self.cop_margin)
             else:
                 A1, b1 = A, b
             if self.brake is not None:
-                Aj, bj = joint_rows(
-                    robot, x_hat, u_lin, d0.a, d0.minv, self.brake, self.joint_margin
+                Aj, bj = _joint_rows(
+                    robot, x_hat.tolist(), prev, lin.a, lin.minv, self.brake, self.joint_margin
                 )
             else:
                 Aj, bj = self._free_rows
@@ -444,8 +607,8 @@ class TorqueQP:
         if not math.isfinite(sum(map(sum, A)) + sum(b)):
             return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
         t = self.tightening
-        if all(abs(v) <= m - t for v, m in zip(des, u_max, strict=True)) and all(
-            _dot(row, des) <= bi - t for row, bi in zip(A, b, strict=True)
+        if all(abs(v) <= m - t for v, m in zip(des, u_max, strict=True)) and _meets(
+            A, [bi - t for bi in b], des
         ):
             # Already inside every limit: u_des is the minimiser.
             return self._finish(des, "bad_input" if bad else "solved", bad, A, b, t0)
@@ -494,18 +657,21 @@ class TorqueQP:
         self._lower[:nu] = lower[:nu]
         g = np.array([-v for v in u_des])
         qp = self._qp
+        complementary = False  # proxsuite's current answer is known to be complementary
         if self._initialised:
             qp.settings.initial_guess = (
                 proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             )
             qp.update(g=g, C=self._C, l=self._lower, u=self._upper)
             qp.solve()
-            if qp.results.info.status == _SOLVED and not self._complementary(lower, upper):
-                # A limit that loosened keeps its old multiplier and proxsuite stops
-                # at once on the stale point: start again from it with zero duals.
-                self.stale_warm_starts += 1
-                qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
-                qp.solve(qp.results.x.copy(), None, np.zeros(self._upper.size))
+            if qp.results.info.status == _SOLVED:
+                complementary = self._complementary(lower, upper)
+                if not complementary:
+                    # A limit that loosened keeps its old multiplier and proxsuite stops
+                    # at once on the stale point: start again from it with zero duals.
+                    self.stale_warm_starts += 1
+                    qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+                    qp.solve(qp.results.x.copy(), None, np.zeros(self._upper.size))
         else:
             qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
             qp.init(self._H, g, None, None, self._C, self._lower, self._upper)
@@ -524,7 +690,7 @@ class TorqueQP:
             c > bi for c, bi in zip(rows, b, strict=True)
         ):
             return u, "violated"
-        if not self._complementary(lower, upper):
+        if not (complementary or self._complementary(lower, upper)):
             return u, "max_iter"
         return u, "solved"
 
@@ -574,11 +740,8 @@ class TorqueQP:
         active = [names[i] for i in range(nu) if u[i] >= u_max[i] - tol]
         active += [names[nu + i] for i in range(nu) if u[i] <= -u_max[i] + tol]
         if A is not None and b is not None:
-            active += [
-                names[2 * nu + i]
-                for i, (row, bi) in enumerate(zip(A, b, strict=True))
-                if bi - _dot(row, u) <= tol
-            ]
+            slack = map(operator.sub, b, _products(A, u))
+            active += [names[2 * nu + i] for i, s in enumerate(slack) if s <= tol]
         if fallback:
             self.fallbacks += 1
             log.debug("torque QP fell back (%s)", status)
@@ -604,17 +767,29 @@ def _one_active_row(
         The minimiser (nu floats), or None if no single row's projection meets
         the others (two or more rows active: proxsuite's case).
     """
-    for i, (g, h_i) in enumerate(zip(rows, h, strict=True)):
-        excess = _dot(g, u_des) - h_i
-        norm = _dot(g, g)
-        if not (excess > 0.0 and norm > 0.0):
+    excess = list(map(operator.sub, _products(rows, u_des), h))
+    for i, e in enumerate(excess):
+        if not e > 0.0:
             continue
-        step = excess / norm
+        g = rows[i]
+        norm = _dot(g, g)
+        if not norm > 0.0:
+            continue
+        step = e / norm
         u = [v - step * w for v, w in zip(u_des, g, strict=True)]
-        others = enumerate(zip(rows, h, strict=True))
-        if all(k == i or _dot(row, u) <= h_k for k, (row, h_k) in others):
+        if _meets(rows[:i], h[:i], u) and _meets(rows[i + 1 :], h[i + 1 :], u):
             return u
     return None
+
+
+def _products(rows: list[list[float]], u: list[float]) -> list[float]:
+    """``rows u`` (n,) for n rows of nu floats and u (nu,), as plain floats."""
+    return list(map(_dot, rows, itertools.repeat(u)))
+
+
+def _meets(rows: list[list[float]], h: list[float], u: list[float]) -> bool:
+    """True if ``rows u <= h`` row by row (rows: n lists of nu floats, h (n,), u (nu,))."""
+    return all(map(operator.le, map(_dot, rows, itertools.repeat(u)), h))
 
 
 @functools.cache
