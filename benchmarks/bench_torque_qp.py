@@ -128,7 +128,7 @@ def main() -> None:
 def linearise(robot: rb.Robot, call: Call) -> object:
     """The linearisation ``TorqueQP.solve`` makes for ``call``: at x_hat and at the step's end."""
     _, x, p, r, u_prev, _ = call
-    prev = np.clip(u_prev, -robot.u_max, robot.u_max).tolist()
+    prev = np.clip(u_prev, -robot.u_max, robot.u_max)
     r = min(max(r, 0.0), robot.head)
     return _end_of_step(robot, x, prev, p, r, _linearise(robot, x, prev, p, r))
 

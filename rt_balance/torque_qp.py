@@ -54,10 +54,12 @@ counted. If the limits admit no torque, the joint rows are dropped first
 command keeps the torque box and puts the centre of pressure as near the sole
 as the box allows (``"infeasible"``).
 
-Cost (the step's budget is 0.5 ms p99): the three robot calls that linearise
-the ankle force at the estimate and at the end of the step take most of a
-solve; the rows, checks and bookkeeping around proxsuite use plain floats,
-which for a handful of torques are several times faster than small arrays.
+Cost (the step's budget is 0.5 ms p99): four Pinocchio calls (ABA derivatives
+and centroidal dynamics derivatives, at the estimate and at the end of the
+step) and the glue around them. The glue, the rows, the checks and the closed
+form run in numba kernels: for a handful of torques each NumPy operation or
+list comprehension costs its Python overhead rather than its arithmetic, and a
+solve made dozens of them.
 """
 
 from __future__ import annotations
@@ -66,11 +68,11 @@ import functools
 import itertools
 import logging
 import math
-import operator
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numba
 import numpy as np
 import pinocchio as pin
 import proxsuite
@@ -147,9 +149,9 @@ def foot_rows(
     Raises:
         ValueError: A shape, a non-finite value or a push off the link.
     """
-    prev = _floats(u_prev)
+    prev = np.array(u_prev, dtype=float)
     lin = _linearise(robot, np.asarray(x, dtype=float), prev, float(p), float(r))
-    return _row_arrays(robot.foot, lin.f, lin.du, prev, cop_margin, f_offset)
+    return _foot_arrays(robot, lin.f, lin.du, prev, cop_margin, f_offset)
 
 
 def foot_rows_end(
@@ -174,48 +176,52 @@ def foot_rows_end(
     Raises:
         ValueError: A shape, a non-finite value or a push off the link.
     """
-    prev = _floats(u_prev)
+    prev = np.array(u_prev, dtype=float)
     x = np.asarray(x, dtype=float)
     lin = _linearise(robot, x, prev, float(p), float(r))
     f, du = _end_of_step(robot, x, prev, float(p), float(r), lin)
-    return _row_arrays(robot.foot, f, du, prev, cop_margin, f_offset)
+    return _foot_arrays(robot, f, du, prev, cop_margin, f_offset)
 
 
-def _row_arrays(
-    foot: Foot,
-    f: list[float],
-    du: list[list[float]],
-    u_prev: list[float],
+def _foot_arrays(
+    robot: Robot,
+    f: np.ndarray,
+    du: np.ndarray,
+    u_prev: np.ndarray,
     cop_margin: float,
     f_offset: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_rows` as arrays A (3, nu) and b (3,), the force shifted by ``f_offset`` (2,) [N]."""
+    """The foot rows A (3, nu), b (3,) of the force ``f + du (u - u_prev)`` shifted by f_offset."""
     if f_offset is not None:
-        f = [v + o for v, o in zip(f, _floats(f_offset), strict=True)]
-    A, b = _rows(foot, f, du, u_prev, cop_margin)
-    return np.array(A), np.array(b)
+        f = f + np.asarray(f_offset, dtype=float)
+    A, b = np.empty((3, robot.nu)), np.empty(3)
+    _foot_kernel(f, du, u_prev, _foot_constants(robot.foot, cop_margin), A, b)
+    return A, b
+
+
+def _foot_constants(foot: Foot, cop_margin: float) -> np.ndarray:
+    """``(h, toe - m, heel + m, F_Z_MIN)`` [m, m, m, N] for :func:`_foot_kernel`."""
+    return np.array([foot.ankle_height, foot.toe - cop_margin, foot.heel + cop_margin, F_Z_MIN])
 
 
 class _Linearisation(NamedTuple):
-    """The ankle force and the accelerations at a state, affine in u, as plain floats.
+    """The ankle force and the accelerations at a state, affine in u.
 
     Attributes:
         f: (2,) ankle force (f_x, f_z) [N] at the state with ``u_prev`` applied.
         du: (2, nu) its slope df/du [N per N m], ``m J_com M^-1`` (rows x, z).
         a: (nv,) joint accelerations [rad/s^2] with ``u_prev`` applied.
         minv: (nv, nu) their slope ``M^-1``.
-        minv_array: The same ``M^-1`` as an array.
     """
 
-    f: list[float]
-    du: list[list[float]]
-    a: list[float]
-    minv: list[list[float]]
-    minv_array: np.ndarray
+    f: np.ndarray
+    du: np.ndarray
+    a: np.ndarray
+    minv: np.ndarray
 
 
 def _linearise(
-    robot: Robot, x: np.ndarray, u_prev: list[float], p: float, r: float
+    robot: Robot, x: np.ndarray, u_prev: np.ndarray, p: float, r: float
 ) -> _Linearisation:
     """The ankle force and the accelerations at ``(x, u_prev, p, r)``, affine in u.
 
@@ -232,25 +238,27 @@ def _linearise(
         ValueError: A shape, a non-finite value or a push off the link.
     """
     nq, nx = robot.nq, robot.nx
-    if x.shape != (nx,) or len(u_prev) != robot.nu:
+    if x.shape != (nx,) or u_prev.shape != (robot.nu,):
         raise ValueError(f"state must have shape ({nx},) and control ({robot.nu},).")
-    state = x.tolist()
-    if not math.isfinite(sum(state)):
+    if not math.isfinite(sum(x.tolist())):
         raise ValueError("state is not finite.")
     robot.check_push(p, r)
     model, data = robot.model, robot.data
     q, v = x[:nq], x[nq:]
-    tau, _ = _push_terms(robot, state, p, r, u_prev, slope=False)
+    tau = np.empty(nq)
+    _torque_kernel(q, u_prev, p, r, robot.lengths, robot.push_link, tau, _NO_SLOPE)
     minv = pin.computeABADerivatives(model, data, q, v, tau)[2].copy()
     a = data.ddq.copy()
-    h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)[3]
-    du = h_a[:3:2].dot(minv).tolist()
-    return _Linearisation(_force(robot, p), du, a.tolist(), minv.tolist(), minv)
+    _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)
+    f, du = np.empty(2), np.empty((2, robot.nu))
+    weight = robot.total_mass * robot.g
+    _force_kernel(h_q, h_v, h_a, minv, minv, 0.0, data.dhg.linear, p, weight, f, du)
+    return _Linearisation(f, du, a, minv)
 
 
 def _end_of_step(
-    robot: Robot, x: np.ndarray, u_prev: list[float], p: float, r: float, lin: _Linearisation
-) -> tuple[list[float], list[list[float]]]:
+    robot: Robot, x: np.ndarray, u_prev: np.ndarray, p: float, r: float, lin: _Linearisation
+) -> tuple[np.ndarray, np.ndarray]:
     """The ankle force (2,) [N] at ``x1 = f(x, u_prev)`` and its total derivative (2, nu) in u.
 
     What :meth:`Robot.ankle_force_derivatives` at x1 chained with
@@ -264,120 +272,29 @@ def _end_of_step(
         ValueError: The state at the end of the step is not finite.
     """
     nq, T = robot.nq, robot.T
-    state = x.tolist()
-    v1 = [vi + T * ai for vi, ai in zip(state[nq:], lin.a, strict=True)]
-    q1 = [qi + T * vi for qi, vi in zip(state[:nq], v1, strict=True)]
-    if not math.isfinite(sum(v1) + sum(q1)):
+    x1, tau, w = np.empty(robot.nx), np.empty(nq), np.empty((nq, nq))
+    _end_state_kernel(x, lin.a, u_prev, p, r, robot.lengths, robot.push_link, T, x1, tau, w)
+    if not math.isfinite(sum(x1.tolist())):
         raise ValueError("the state at the end of the step is not finite.")
     model, data = robot.model, robot.data
-    tau, w = _push_terms(robot, q1, p, r, u_prev, slope=True)
-    x1 = np.array(q1 + v1)
     q, v = x1[:nq], x1[nq:]
-    minv = lin.minv_array
-    dx = np.concatenate((T * minv, minv)) * T  # dx1/du: (T^2 M^-1, T M^-1)
-    a_q, a_v, minv1 = pin.computeABADerivatives(model, data, q, v, tau)
-    # da1/du = [da1/dq | da1/dv] dx1/du + M1^-1, the push's d tau/dq in da1/dq.
-    da = np.concatenate((a_q + minv1.dot(w), a_v), axis=1).dot(dx) + minv1
+    a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
+    da = np.empty((nq, robot.nu))
+    _end_accel_kernel(a_q, a_v, minv, w, lin.minv, T, da)
     a = data.ddq.copy()
     _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)
-    # df1/du = [df1/dq | df1/dv] dx1/du + df1/da da1/du (rows x and z).
-    du = np.concatenate((h_q, h_v, h_a), axis=1)[:3:2].dot(np.concatenate((dx, da)))
-    return _force(robot, p), du.tolist()
+    f, du = np.empty(2), np.empty((2, robot.nu))
+    weight = robot.total_mass * robot.g
+    _force_kernel(h_q, h_v, h_a, da, lin.minv, T, data.dhg.linear, p, weight, f, du)
+    return f, du
 
 
-def _force(robot: Robot, p: float) -> list[float]:
-    """The ankle force (f_x, f_z) [N] from the momentum rate Pinocchio last computed.
-
-    ``f = hdot_lin - (p, 0) + (0, m g)`` as :meth:`Robot.ankle_force_derivatives`.
-    """
-    hdot = robot.data.dhg.linear.tolist()
-    return [hdot[0] - p, hdot[2] + robot.total_mass * robot.g]
-
-
-def _push_terms(
-    robot: Robot, q: list[float], p: float, r: float, u: list[float], slope: bool
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """The joint torques ``u + J_c^T F`` (nq,) [N m] with the push, and ``d(J_c^T F)/dq``.
-
-    The conventions of :meth:`Robot._push_terms` (``F = (p, 0)`` horizontal in
-    the world at ``r`` along the pushed link ``k``): with the joints ``o_i``
-    and the push point ``c`` relative to the ankle, for joints ``i, j <= k``::
-
-        tau_i = p (o_iz - c_z)          d tau_i/dq_j = p (o_max(i,j),x - c_x)
-
-    Args:
-        robot: The model. q: (nq,) angles [rad] (more entries are ignored).
-        p, r: Push [N] and its location [m].
-        u: (nu,) torques [N m] the push torque is added to.
-        slope: Also return ``d tau/dq`` (nq, nq) [N m / rad] (else None).
-    """
-    k, n = robot.push_link, robot.nq
-    lengths = robot.lengths.tolist()
-    reach, heights = [0.0], [0.0]
-    phi = 0.0
-    for j in range(k + 1):
-        phi += q[j]
-        arm = lengths[j] if j < k else r
-        reach.append(reach[-1] - arm * math.sin(phi))
-        heights.append(heights[-1] + arm * math.cos(phi))
-    top = heights[-1]
-    tau = list(u)
-    for i in range(k + 1):
-        tau[i] += p * (heights[i] - top)
-    if not slope:
-        return np.array(tau), None
-    tip = reach[-1]
-    column = [p * (reach[j] - tip) for j in range(k + 1)]  # d tau_i/dq_j for j >= i
-    rest = [0.0] * (n - k - 1)
-    dtau = [[column[i]] * (i + 1) + column[i + 1 :] + rest for i in range(k + 1)]
-    dtau += [[0.0] * n for _ in rest]
-    return np.array(tau), np.array(dtau)
-
-
-def _floats(v: np.ndarray) -> list[float]:
-    """A (n,) array as n plain floats."""
-    return np.asarray(v, dtype=float).tolist()
-
-
-def _finite(v: object, n: int) -> list[float] | None:
-    """``v`` as n plain floats, or None if it has another shape or a non-finite value."""
-    a = np.asarray(v, dtype=float)
+def _finite(v: object, n: int) -> np.ndarray | None:
+    """``v`` as a new (n,) array, or None if it has another shape or a non-finite value."""
+    a = np.array(v, dtype=float)
     if a.shape != (n,):
         return None
-    values = a.tolist()
-    return values if math.isfinite(sum(values)) else None
-
-
-def _dot(a: list[float], b: list[float]) -> float:
-    """Dot product of two short lists of floats (of the same length)."""
-    return sum(map(operator.mul, a, b))
-
-
-def _rows(
-    foot: Foot, f: list[float], du: list[list[float]], u_prev: list[float], cop_margin: float
-) -> tuple[list[list[float]], list[float]]:
-    """Rows A u <= b of the foot for the affine force ``f + du (u - u_prev)``.
-
-    ``f`` (2,) [N], ``du`` (2, nu) [N / N m], ``u_prev`` (nu,) [N m], all plain
-    floats (for a handful of torques several times faster than small arrays).
-    Returns A as 3 lists of nu floats and b as 3 floats.
-    """
-    h = foot.ankle_height
-    toe, heel = foot.toe - cop_margin, foot.heel + cop_margin
-    dfx, dfz = du
-    # f(u) = c + du u with c = f - du u_prev; moment(u) = tau_a - h f_x(u).
-    cx = f[0] - _dot(dfx, u_prev)
-    cz = f[1] - _dot(dfz, u_prev)
-    moment_a = [-h * d for d in dfx]
-    moment_a[0] += 1.0
-    moment_c = -h * cx
-    A = [
-        [m - toe * d for m, d in zip(moment_a, dfz, strict=True)],
-        [heel * d - m for m, d in zip(moment_a, dfz, strict=True)],
-        [-d for d in dfz],
-    ]
-    b = [toe * cz - moment_c, moment_c - heel * cz, cz - F_Z_MIN]
-    return A, b
+    return a if math.isfinite(sum(a.tolist())) else None
 
 
 def joint_rows(
@@ -402,38 +319,25 @@ def joint_rows(
     Returns:
         A as 2 nq lists of nu floats, b as 2 nq floats.
     """
-    return _joint_rows(
-        robot, _floats(x), _floats(u_prev), _floats(a), np.asarray(minv).tolist(), brake, margin
+    A, b = np.empty((2 * robot.nq, robot.nu)), np.empty(2 * robot.nq)
+    _joint_kernel(
+        np.asarray(x, dtype=float),
+        np.asarray(u_prev, dtype=float),
+        np.asarray(a, dtype=float),
+        np.asarray(minv, dtype=float),
+        _stop_constants(robot, brake, margin),
+        A,
+        b,
     )
+    return A.tolist(), b.tolist()
 
 
-def _joint_rows(
-    robot: Robot,
-    x: list[float],
-    u_prev: list[float],
-    a: list[float],
-    minv: list[list[float]],
-    brake: float,
-    margin: float,
-) -> tuple[list[list[float]], list[float]]:
-    """:func:`joint_rows` with every argument as plain floats (x (nx,), minv nv lists of nu)."""
-    nq, T = robot.nq, robot.T
-    q, v = x[:nq], x[nq:]
-    bt = brake * T
-    A: list[list[float]] = []
-    b: list[float] = []
-    for j in range(nq):
-        row = minv[j]
-        offset = a[j] - _dot(row, u_prev)  # a_j(u) = offset + row u
-        room_low = q[j] - robot.q_lower[j] - margin
-        room_high = robot.q_upper[j] - margin - q[j]
-        v_low = bt - math.sqrt(bt * bt + 2.0 * brake * room_low) if room_low > 0.0 else 0.0
-        v_high = math.sqrt(bt * bt + 2.0 * brake * room_high) - bt if room_high > 0.0 else 0.0
-        A.append([-w for w in row])
-        b.append(offset - (v_low - v[j]) / T)
-        A.append(list(row))
-        b.append((v_high - v[j]) / T - offset)
-    return A, b
+def _stop_constants(robot: Robot, brake: float, margin: float) -> np.ndarray:
+    """``(q_lower, q_upper, brake, margin, T)`` (2 nq + 3,) [rad, rad/s^2, rad, s] of the stops.
+
+    For :func:`_joint_kernel`; a brake that is not positive means no joint rows.
+    """
+    return np.concatenate((robot.q_lower, robot.q_upper, [brake, margin, robot.T]))
 
 
 def limit_names(robot: Robot) -> tuple[str, ...]:
@@ -453,6 +357,8 @@ def limit_names(robot: Robot) -> tuple[str, ...]:
 
 class TorqueQP:
     """The warm-started proxsuite QP of the module docstring, with its fallback.
+
+    The settings below are fixed at construction (the rows' constants are built from them).
 
     Args:
         robot: The model (its torque limits and foot).
@@ -508,11 +414,12 @@ class TorqueQP:
         self.end_rows = bool(end_rows)
         self.one_row = bool(one_row)
         nu = robot.nu
-        unit = [[float(i == j) for i in range(nu)] for j in range(nu)]
-        self._box_rows = unit + [[-v for v in row] for row in unit]
         self.names = limit_names(robot)
         self._n_rows = 6 + 2 * robot.nq
-        self._free_rows = ([[0.0] * nu] * (2 * robot.nq), [1.0] * (2 * robot.nq))
+        self._foot = _foot_constants(robot.foot, self.cop_margin)
+        self._stops = _stop_constants(robot, -1.0 if brake is None else brake, self.joint_margin)
+        self._box = robot.u_max - self.tightening
+        self._no_rows = (np.empty((0, nu)), np.empty(0))
         self._qp = proxsuite.proxqp.dense.QP(nu, 0, nu + self._n_rows)
         self._qp.settings.eps_abs = 1e-9
         self._qp.settings.eps_rel = 0.0
@@ -523,7 +430,7 @@ class TorqueQP:
         self._C = np.vstack((np.eye(nu), np.zeros((self._n_rows, nu))))
         self._lower = np.concatenate((-robot.u_max, np.full(self._n_rows, -_INF)))
         self._upper = np.concatenate((robot.u_max, np.zeros(self._n_rows)))
-        self._u_max = robot.u_max.tolist()
+        self._u_max = robot.u_max.copy()
         self._r_max = float(robot.lengths[robot.push_link])
         self.fallbacks = 0
         self.solves = 0
@@ -570,46 +477,36 @@ class TorqueQP:
         robot = self.robot
         nu = robot.nu
         u_max = self._u_max
-        prev = _finite(u_prev, nu) or [0.0] * nu
-        prev = [min(max(v, -m), m) for v, m in zip(prev, u_max, strict=True)]
+        prev = _finite(u_prev, nu)
+        if prev is None:
+            prev = np.zeros(nu)
+        _clip(prev, u_max)
         des = _finite(u_des, nu)
         bad = des is None
         if des is None:
-            des = list(prev)
+            des = prev.copy()
         try:
             r_hat = min(max(float(r_hat), 0.0), self._r_max)
             x_hat = np.asarray(x_hat, dtype=float)
             p_hat = float(p_hat)
             lin = _linearise(robot, x_hat, prev, p_hat, r_hat)
-            f0 = lin.f
-            measured = None if f_measured is None else _finite(f_measured, 2)
-            offset = None
-            if measured is not None:
-                offset = [m - f for m, f in zip(measured, f0, strict=True)]
-                f0 = measured
-            A, b = _rows(robot.foot, f0, lin.du, prev, self.cop_margin)
+            f0, f1, du1 = lin.f, lin.f, lin.du
             if self.end_rows:
                 f1, du1 = _end_of_step(robot, x_hat, prev, p_hat, r_hat, lin)
-                if offset is not None:
-                    f1 = [f + o for f, o in zip(f1, offset, strict=True)]
-                A1, b1 = _rows(robot.foot, f1, du1, prev, self.cop_margin)
-            else:
-                A1, b1 = A, b
-            if self.brake is not None:
-                Aj, bj = _joint_rows(
-                    robot, x_hat.tolist(), prev, lin.a, lin.minv, self.brake, self.joint_margin
-                )
-            else:
-                Aj, bj = self._free_rows
+            measured = None if f_measured is None else _finite(f_measured, 2)
+            if measured is not None:
+                f0, f1 = measured, f1 + (measured - lin.f)
         except (ValueError, TypeError):
             return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
-        A, b = A + A1 + Aj, b + b1 + bj
-        if not math.isfinite(sum(map(sum, A)) + sum(b)):
-            return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
+        A, b = np.empty((self._n_rows, nu)), np.empty(self._n_rows)
         t = self.tightening
-        if all(abs(v) <= m - t for v, m in zip(des, u_max, strict=True)) and _meets(
-            A, [bi - t for bi in b], des
-        ):
+        where = _rows_kernel(
+            f0, lin.du, f1, du1, prev, self._foot, x_hat, lin.a, lin.minv, self._stops,
+            A, b, des, u_max, t,
+        )  # fmt: skip
+        if where == _BAD_ROWS:
+            return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
+        if where == _INSIDE:
             # Already inside every limit: u_des is the minimiser.
             return self._finish(des, "bad_input" if bad else "solved", bad, A, b, t0)
         u, status = self._proxsuite(des, A, b)
@@ -617,45 +514,40 @@ class TorqueQP:
             status = "bad_input"
         if status == "solved":
             return self._finish(u, status, False, A, b, t0)
-        G, h = np.array(A), np.array(b) - t
-        box, target = np.array(u_max) - t, np.array(des)
-        projected = _project(target, G, h, box)
+        h, box = b - t, self._box
+        projected = _project(des, A, h, box)
         if projected is None:
-            projected = _project(target, G[:6], h[:6], box)
+            projected = _project(des, A[:6], h[:6], box)
             status = "joint_infeasible"
         if projected is None:
-            projected = _project(target, G[:3], h[:3], box)
+            projected = _project(des, A[:3], h[:3], box)
             status = "end_infeasible" if projected is not None else "infeasible"
         if projected is None:
-            projected = _least_violation(target, G[:3], h[:3], box)
-        return self._finish(projected.tolist(), status, True, A, b, t0)
+            projected = _least_violation(des, A[:3], h[:3], box)
+        return self._finish(projected, status, True, A, b, t0)
 
-    def _proxsuite(
-        self, u_des: list[float], A: list[list[float]], b: list[float]
-    ) -> tuple[list[float], str]:
+    def _proxsuite(self, u_des: np.ndarray, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, str]:
         """The QP's answer and status, for a ``u_des`` that breaks some limit.
 
         The closed form when one row is active (``one_row``), else proxsuite's
         answer; ``"violated"`` if that breaks a true row.
 
         Args:
-            u_des: (nu,) desired torque [N m]. A, b: the foot and joint rows
-                ``A u <= b`` (lists of nu floats, floats), before the tightening.
+            u_des: (nu,) desired torque [N m]. A (6 + 2 nq, nu), b (6 + 2 nq,): the
+                foot and joint rows ``A u <= b``, before the tightening.
         """
         nu = self.robot.nu
         t = self.tightening
-        box = [m - t for m in self._u_max]
         if self.one_row:
-            u = _one_active_row(u_des, self._box_rows + A, box + box + [v - t for v in b])
-            if u is not None:
+            u = np.empty(nu)
+            if _one_active_row(u_des, A, b, self._box, t, u):
                 self.closed_forms += 1
                 return u, "solved"
-        upper = box + [v - t for v in b]
-        lower = [-v for v in box] + [-_INF] * len(b)
         self._C[nu:] = A
-        self._upper[:] = upper
-        self._lower[:nu] = lower[:nu]
-        g = np.array([-v for v in u_des])
+        self._upper[:nu] = self._box
+        self._upper[nu:] = b - t
+        self._lower[:nu] = -self._box
+        g = -u_des
         qp = self._qp
         complementary = False  # proxsuite's current answer is known to be complementary
         if self._initialised:
@@ -665,7 +557,7 @@ class TorqueQP:
             qp.update(g=g, C=self._C, l=self._lower, u=self._upper)
             qp.solve()
             if qp.results.info.status == _SOLVED:
-                complementary = self._complementary(lower, upper)
+                complementary = self._complementary()
                 if not complementary:
                     # A limit that loosened keeps its old multiplier and proxsuite stops
                     # at once on the stale point: start again from it with zero duals.
@@ -677,46 +569,36 @@ class TorqueQP:
             qp.init(self._H, g, None, None, self._C, self._lower, self._upper)
             self._initialised = True
             qp.solve()
-        u = qp.results.x.tolist()
+        u = qp.results.x.copy()
         info = qp.results.info.status
         if info != _SOLVED:
             self._initialised = False
             return u, _STATUS.get(info, "max_iter")
-        if not all(map(math.isfinite, u)):
+        if not np.isfinite(u).all():
             self._initialised = False
             return u, "non_finite"
-        rows = (self._C[nu:] @ qp.results.x).tolist()
-        if any(abs(v) > m for v, m in zip(u, self._u_max, strict=True)) or any(
-            c > bi for c, bi in zip(rows, b, strict=True)
-        ):
+        if np.any(np.abs(u) > self._u_max) or np.any(A @ u > b):
             return u, "violated"
-        if not (complementary or self._complementary(lower, upper)):
+        if not (complementary or self._complementary()):
             return u, "max_iter"
         return u, "solved"
 
-    def _complementary(self, lower: list[float], upper: list[float]) -> bool:
+    def _complementary(self) -> bool:
         """True if every row with a multiplier is tight (the KKT point is not stale).
 
-        Args:
-            lower, upper: (nu + 6 + 2 nq,) the bounds of the rows ``C u`` as given to proxsuite.
+        Checks proxsuite's answer against the bounds ``_lower``, ``_upper`` it was given.
         """
         res = self._qp.results
-        cx, z = (self._C @ res.x).tolist(), res.z.tolist()
-        ztol = 1e-7 * (1.0 + max(map(abs, z), default=0.0))
-        stol = 1e-5
-        return all(
-            (zi <= ztol or hi - c <= stol) and (zi >= -ztol or c - lo <= stol)
-            for zi, c, lo, hi in zip(z, cx, lower, upper, strict=True)
-        )
+        return _complementary(self._C @ res.x, res.z, self._lower, self._upper)
 
-    def _nominal(self, u_des: list[float]) -> list[float]:
+    def _nominal(self, u_des: np.ndarray) -> np.ndarray:
         """A command for an estimate the foot rows cannot be built at.
 
         The box, with the ankle torque inside what the sole carries standing still.
         """
         foot = self.robot.foot
         weight = self.robot.total_mass * self.robot.g
-        u = [min(max(v, -m), m) for v, m in zip(u_des, self._u_max, strict=True)]
+        u = np.clip(u_des, -self._u_max, self._u_max)
         lo = (foot.heel + self.cop_margin) * weight * 0.5
         hi = (foot.toe - self.cop_margin) * weight * 0.5
         u[0] = min(max(u[0], lo), hi)
@@ -724,72 +606,28 @@ class TorqueQP:
 
     def _finish(
         self,
-        u: list[float],
+        u: np.ndarray,
         status: str,
         fallback: bool,
-        A: list[list[float]] | None,
-        b: list[float] | None,
+        A: np.ndarray | None,
+        b: np.ndarray | None,
         t0: float,
     ) -> QpResult:
-        """The result for the command ``u`` (nu floats): made finite, clipped, limits named."""
-        u_max = self._u_max
-        nu = len(u_max)
-        u = [min(max(v, -m), m) if math.isfinite(v) else 0.0 for v, m in zip(u, u_max, strict=True)]
+        """The result for the command ``u``: made finite, clipped, limits named.
+
+        ``u`` (nu,) is an array of the QP's own, clipped in place and returned.
+        """
         tol = 10.0 * self.tightening + 1e-9
+        if A is None or b is None:
+            A, b = self._no_rows
+        active = np.empty(2 * u.size + b.size, dtype=np.bool_)
+        _settle(u, self._u_max, A, b, tol, active)
         names = self.names
-        active = [names[i] for i in range(nu) if u[i] >= u_max[i] - tol]
-        active += [names[nu + i] for i in range(nu) if u[i] <= -u_max[i] + tol]
-        if A is not None and b is not None:
-            slack = map(operator.sub, b, _products(A, u))
-            active += [names[2 * nu + i] for i, s in enumerate(slack) if s <= tol]
         if fallback:
             self.fallbacks += 1
             log.debug("torque QP fell back (%s)", status)
-        return QpResult(np.array(u), status, fallback, tuple(active), time.perf_counter() - t0)
-
-
-def _one_active_row(
-    u_des: list[float], rows: list[list[float]], h: list[float]
-) -> list[float] | None:
-    """The minimiser of ``||u - u_des||^2`` s.t. ``rows u <= h`` when one row is active.
-
-    For a row ``g u <= h_i`` that u_des breaks, the projection of u_des onto its
-    boundary meets the KKT conditions (multiplier ``(g u_des - h_i) / |g|^2 > 0``,
-    the only one) if it meets every other row, and is then the unique minimiser
-    of the strictly convex QP. About 5 us against proxsuite's 10 to 12 warm
-    iterations here.
-
-    Args:
-        u_des: (nu,) desired torque [N m]. rows, h: every row of the QP as
-            nu-float lists and its bound (the box as unit rows), tightened.
-
-    Returns:
-        The minimiser (nu floats), or None if no single row's projection meets
-        the others (two or more rows active: proxsuite's case).
-    """
-    excess = list(map(operator.sub, _products(rows, u_des), h))
-    for i, e in enumerate(excess):
-        if not e > 0.0:
-            continue
-        g = rows[i]
-        norm = _dot(g, g)
-        if not norm > 0.0:
-            continue
-        step = e / norm
-        u = [v - step * w for v, w in zip(u_des, g, strict=True)]
-        if _meets(rows[:i], h[:i], u) and _meets(rows[i + 1 :], h[i + 1 :], u):
-            return u
-    return None
-
-
-def _products(rows: list[list[float]], u: list[float]) -> list[float]:
-    """``rows u`` (n,) for n rows of nu floats and u (nu,), as plain floats."""
-    return list(map(_dot, rows, itertools.repeat(u)))
-
-
-def _meets(rows: list[list[float]], h: list[float], u: list[float]) -> bool:
-    """True if ``rows u <= h`` row by row (rows: n lists of nu floats, h (n,), u (nu,))."""
-    return all(map(operator.le, map(_dot, rows, itertools.repeat(u)), h))
+        named = tuple([names[i] for i in active.nonzero()[0].tolist()])
+        return QpResult(u, status, fallback, named, time.perf_counter() - t0)
 
 
 @functools.cache
@@ -863,3 +701,372 @@ def _least_violation(
             i = np.flatnonzero(better)
             best = v[i[int(np.argmin(v[i, -1]))], :nu]
     return np.clip(best, -u_max, u_max)
+
+
+# The numba kernels of the module docstring's cost, generic in the number of
+# joints. The rows, checks and closed form do the arithmetic of the plain-float
+# Python they replaced, in the same order.
+
+_NO_SLOPE = np.empty((0, 0))
+"""The ``slope`` argument of :func:`_torque_kernel` when d tau/dq is not wanted."""
+_BAD_ROWS, _INSIDE, _OUTSIDE = 0, 1, 2
+"""What :func:`_rows_kernel` found."""
+
+
+@numba.njit(cache=True)
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """Dot product of two (n,) arrays, summed from the first entry on."""
+    acc = 0.0
+    for i in range(a.shape[0]):
+        acc += a[i] * b[i]
+    return acc
+
+
+@numba.njit(cache=True)
+def _torque_kernel(
+    q: np.ndarray,
+    u: np.ndarray,
+    p: float,
+    r: float,
+    lengths: np.ndarray,
+    k: int,
+    tau: np.ndarray,
+    slope: np.ndarray,
+) -> None:
+    """The joint torques with the push, ``tau = u + J_c^T F`` (nq,) [N m], and its d/dq.
+
+    The conventions of :meth:`Robot._push_terms` (``F = (p, 0)`` horizontal in
+    the world at ``r`` [m] up the pushed link ``k``, ``lengths`` (nq,) [m]):
+    with the joints ``o_i`` and the push point ``c`` taken from the ankle, for
+    joints ``i, j <= k``::
+
+        tau_i = u_i + p (o_iz - c_z)        d tau_i/dq_j = p (o_max(i,j),x - c_x)
+
+    ``slope`` (nq, nq) [N m / rad] receives ``d tau/dq`` unless it is empty.
+    """
+    n = q.shape[0]
+    reach, height = np.zeros(k + 2), np.zeros(k + 2)
+    phi = 0.0
+    for j in range(k + 1):
+        phi += q[j]
+        arm = lengths[j] if j < k else r
+        reach[j + 1] = reach[j] - arm * math.sin(phi)
+        height[j + 1] = height[j] + arm * math.cos(phi)
+    for i in range(n):
+        tau[i] = u[i] + p * (height[i] - height[k + 1]) if i <= k else u[i]
+    if slope.shape[0] == n:
+        for i in range(n):
+            for j in range(n):
+                inside = i <= k and j <= k
+                slope[i, j] = p * (reach[max(i, j)] - reach[k + 1]) if inside else 0.0
+
+
+@numba.njit(cache=True)
+def _end_state_kernel(
+    x: np.ndarray,
+    a: np.ndarray,
+    u: np.ndarray,
+    p: float,
+    r: float,
+    lengths: np.ndarray,
+    k: int,
+    T: float,
+    x1: np.ndarray,
+    tau: np.ndarray,
+    slope: np.ndarray,
+) -> None:
+    """The state ``x1`` (nx,) one Euler step of eq. (2) after x, and the torques there.
+
+    ``a`` (nv,) the accelerations at x; ``tau`` (nq,) and ``slope`` (nq, nq) as
+    :func:`_torque_kernel` at x1.
+    """
+    n = a.shape[0]
+    for i in range(n):
+        x1[n + i] = x[n + i] + T * a[i]
+        x1[i] = x[i] + T * x1[n + i]
+    _torque_kernel(x1[:n], u, p, r, lengths, k, tau, slope)
+
+
+@numba.njit(cache=True)
+def _end_accel_kernel(
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv1: np.ndarray,
+    slope: np.ndarray,
+    minv: np.ndarray,
+    T: float,
+    da: np.ndarray,
+) -> None:
+    """``da`` (nv, nu): the total derivative in u of the accelerations at the step's end.
+
+    ``da = (a_q + M1^-1 slope) dq1/du + a_v dv1/du + M1^-1`` with Pinocchio's ABA
+    derivatives ``a_q``, ``a_v``, ``M1^-1`` at x1 (each (nv, nv)), the push's
+    ``slope`` d tau/dq there and ``dv1/du = T M^-1``, ``dq1/du = T^2 M^-1`` from
+    ``minv`` (nv, nu) at the start.
+    """
+    n, nu = minv.shape
+    for i in range(n):
+        for c in range(nu):
+            acc = minv1[i, c]
+            for m in range(n):
+                push = 0.0
+                for j in range(n):
+                    push += minv1[i, j] * slope[j, m]
+                acc += (a_q[i, m] + push) * (T * T * minv[m, c]) + a_v[i, m] * (T * minv[m, c])
+            da[i, c] = acc
+
+
+@numba.njit(cache=True)
+def _force_kernel(
+    h_q: np.ndarray,
+    h_v: np.ndarray,
+    h_a: np.ndarray,
+    da: np.ndarray,
+    minv: np.ndarray,
+    T: float,
+    hdot: np.ndarray,
+    p: float,
+    weight: float,
+    f: np.ndarray,
+    du: np.ndarray,
+) -> None:
+    """The ankle force ``f`` (2,) [N] and its total derivative ``du`` (2, nu) in u, rows x, z.
+
+    ``f = hdot_lin(x, z) - (p, 0) + (0, m g)`` as :meth:`Robot.ankle_force_derivatives`,
+    ``hdot`` (3,) the rate of the linear momentum [N]; ``du = df/da da + df/dq
+    dq/du + df/dv dv/du`` with Pinocchio's centroidal derivatives ``h_q``,
+    ``h_v``, ``h_a`` (6, nv), the accelerations' ``da`` (nv, nu) and the state's
+    ``dv/du = T M^-1``, ``dq/du = T^2 M^-1`` from ``minv`` (nv, nu) (T = 0:
+    the state held, at the estimate).
+    """
+    n, nu = da.shape
+    for row in range(2):
+        for c in range(nu):
+            acc = 0.0
+            for m in range(n):
+                acc += h_a[2 * row, m] * da[m, c]
+            state = 0.0
+            for m in range(n):
+                state += h_q[2 * row, m] * (T * T * minv[m, c]) + h_v[2 * row, m] * (T * minv[m, c])
+            du[row, c] = acc + state
+    f[0] = hdot[0] - p
+    f[1] = hdot[2] + weight
+
+
+@numba.njit(cache=True)
+def _foot_kernel(
+    f: np.ndarray,
+    du: np.ndarray,
+    u_prev: np.ndarray,
+    foot: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+) -> None:
+    """Rows ``A u <= b`` (3, nu), (3,) of the foot for the affine force ``f + du (u - u_prev)``.
+
+    ``f`` (2,) [N], ``du`` (2, nu) [N / N m], ``u_prev`` (nu,) [N m], ``foot``
+    of :func:`_foot_constants`. With ``f(u) = c + du u`` and the moment about the
+    sole ``tau_a - h f_x(u)``: toe, heel, lift (see :func:`foot_rows`).
+    """
+    h, toe, heel, f_z_min = foot[0], foot[1], foot[2], foot[3]
+    cx = f[0] - _dot(du[0], u_prev)
+    cz = f[1] - _dot(du[1], u_prev)
+    for j in range(u_prev.shape[0]):
+        moment = -h * du[0, j]
+        if j == 0:
+            moment += 1.0
+        A[0, j] = moment - toe * du[1, j]
+        A[1, j] = heel * du[1, j] - moment
+        A[2, j] = -du[1, j]
+    moment_c = -h * cx
+    b[0] = toe * cz - moment_c
+    b[1] = moment_c - heel * cz
+    b[2] = cz - f_z_min
+
+
+@numba.njit(cache=True)
+def _joint_kernel(
+    x: np.ndarray,
+    u_prev: np.ndarray,
+    a: np.ndarray,
+    minv: np.ndarray,
+    stops: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+) -> None:
+    """The joint rows (2 nq, nu), (2 nq,) of :func:`joint_rows`: lower, then upper, per joint.
+
+    ``stops`` of :func:`_stop_constants`.
+    """
+    n = a.shape[0]
+    brake, margin, T = stops[2 * n], stops[2 * n + 1], stops[2 * n + 2]
+    bt = brake * T
+    for j in range(n):
+        offset = a[j] - _dot(minv[j], u_prev)  # a_j(u) = offset + minv_j u
+        room_low = x[j] - stops[j] - margin
+        room_high = stops[n + j] - margin - x[j]
+        v_low = bt - math.sqrt(bt * bt + 2.0 * brake * room_low) if room_low > 0.0 else 0.0
+        v_high = math.sqrt(bt * bt + 2.0 * brake * room_high) - bt if room_high > 0.0 else 0.0
+        for c in range(minv.shape[1]):
+            A[2 * j, c] = -minv[j, c]
+            A[2 * j + 1, c] = minv[j, c]
+        b[2 * j] = offset - (v_low - x[n + j]) / T
+        b[2 * j + 1] = (v_high - x[n + j]) / T - offset
+
+
+@numba.njit(cache=True)
+def _rows_kernel(
+    f0: np.ndarray,
+    du0: np.ndarray,
+    f1: np.ndarray,
+    du1: np.ndarray,
+    u_prev: np.ndarray,
+    foot: np.ndarray,
+    x: np.ndarray,
+    a: np.ndarray,
+    minv: np.ndarray,
+    stops: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    u_des: np.ndarray,
+    u_max: np.ndarray,
+    t: float,
+) -> int:
+    """Every row of the QP but the box, ``A`` (6 + 2 nq, nu), ``b`` (6 + 2 nq,), in name order.
+
+    The foot rows of the force ``(f0, du0)`` at the estimate and ``(f1, du1)`` at
+    the step's end, then the joint rows (:func:`_joint_kernel`), or ``0 <= 1``
+    for each when the brake in ``stops`` is not positive (no joint rows).
+
+    Returns:
+        ``_BAD_ROWS`` if a row is not finite, ``_INSIDE`` if ``u_des`` (nu,) meets
+        the box ``u_max`` (nu,) and every row, each tightened by t, else ``_OUTSIDE``.
+    """
+    _foot_kernel(f0, du0, u_prev, foot, A[:3], b[:3])
+    _foot_kernel(f1, du1, u_prev, foot, A[3:6], b[3:6])
+    if stops[a.shape[0] * 2] > 0.0:
+        _joint_kernel(x, u_prev, a, minv, stops, A[6:], b[6:])
+    else:
+        A[6:] = 0.0
+        b[6:] = 1.0
+    if not _finite_rows(A, b):
+        return _BAD_ROWS
+    return _INSIDE if _inside(A, b, u_des, u_max, t) else _OUTSIDE
+
+
+@numba.njit(cache=True)
+def _finite_rows(A: np.ndarray, b: np.ndarray) -> bool:
+    """True if the sum of every entry of A (row sums first) and b is finite."""
+    total = 0.0
+    for i in range(A.shape[0]):
+        row = 0.0
+        for j in range(A.shape[1]):
+            row += A[i, j]
+        total += row
+    bound = 0.0
+    for i in range(b.shape[0]):
+        bound += b[i]
+    return math.isfinite(total + bound)
+
+
+@numba.njit(cache=True)
+def _inside(A: np.ndarray, b: np.ndarray, u: np.ndarray, u_max: np.ndarray, t: float) -> bool:
+    """True if u (nu,) meets the box and every row ``A u <= b``, each tightened by t."""
+    for i in range(u.shape[0]):
+        if not abs(u[i]) <= u_max[i] - t:
+            return False
+    meets = True
+    for i in range(A.shape[0]):
+        meets = meets and _dot(A[i], u) <= b[i] - t
+    return meets
+
+
+@numba.njit(cache=True)
+def _one_active_row(
+    u_des: np.ndarray, A: np.ndarray, b: np.ndarray, box: np.ndarray, t: float, u: np.ndarray
+) -> bool:
+    """The minimiser ``u`` (nu,) of ``||u - u_des||^2`` when a single row is active.
+
+    Over the box ``|u| <= box`` (as unit rows, maxima then minima) and the rows
+    ``A u <= b - t``: for a row ``g u <= h_i`` that u_des breaks, the projection
+    of u_des onto its boundary meets the KKT conditions (multiplier
+    ``(g u_des - h_i) / |g|^2 > 0``, the only one) if it meets every other row,
+    and is then the unique minimiser of the strictly convex QP; a fraction of
+    proxsuite's 10 to 12 warm iterations here.
+
+    Returns:
+        True with the minimiser in ``u``, or False if no single row's projection
+        meets the others (two or more rows active: proxsuite's case).
+    """
+    nu = u_des.shape[0]
+    n = 2 * nu + A.shape[0]
+    G, h = np.zeros((n, nu)), np.empty(n)
+    for i in range(nu):
+        G[i, i], G[nu + i, i] = 1.0, -1.0
+        h[i], h[nu + i] = box[i], box[i]
+    G[2 * nu :] = A
+    for i in range(A.shape[0]):
+        h[2 * nu + i] = b[i] - t
+    for i in range(n):
+        excess = _dot(G[i], u_des) - h[i]
+        if not excess > 0.0:
+            continue
+        norm = _dot(G[i], G[i])
+        if not norm > 0.0:
+            continue
+        step = excess / norm
+        for j in range(nu):
+            u[j] = u_des[j] - step * G[i, j]
+        meets = True
+        for k in range(n):
+            if k != i and not _dot(G[k], u) <= h[k]:
+                meets = False
+                break
+        if meets:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def _complementary(cx: np.ndarray, z: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+    """True if every row of ``lower <= C x <= upper`` with a multiplier in z is tight.
+
+    ``cx`` (m,) the rows at proxsuite's answer, z (m,) its multipliers: a
+    multiplier above ``1e-7 (1 + max |z|)`` needs its bound within 1e-5.
+    """
+    biggest = 0.0
+    for i in range(z.shape[0]):
+        biggest = max(biggest, abs(z[i]))
+    ztol = 1e-7 * (1.0 + biggest)
+    for i in range(z.shape[0]):
+        if not (z[i] <= ztol or upper[i] - cx[i] <= 1e-5):
+            return False
+        if not (z[i] >= -ztol or cx[i] - lower[i] <= 1e-5):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _clip(u: np.ndarray, u_max: np.ndarray) -> None:
+    """Clip the finite u (nu,) into the box ``|u| <= u_max`` in place."""
+    for i in range(u.shape[0]):
+        u[i] = min(max(u[i], -u_max[i]), u_max[i])
+
+
+@numba.njit(cache=True)
+def _settle(
+    u: np.ndarray, u_max: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float, active: np.ndarray
+) -> None:
+    """Make u (nu,) finite (0 for a non-finite entry) and clip it into the box, in place.
+
+    ``active`` (2 nu + m,) then flags the limits u sits on within ``tol``, in
+    :func:`limit_names` order: box maxima, box minima, the m rows ``A u <= b``.
+    """
+    nu = u.shape[0]
+    for i in range(nu):
+        u[i] = min(max(u[i], -u_max[i]), u_max[i]) if math.isfinite(u[i]) else 0.0
+    for i in range(nu):
+        active[i] = u[i] >= u_max[i] - tol
+        active[nu + i] = u[i] <= -u_max[i] + tol
+    for i in range(A.shape[0]):
+        active[2 * nu + i] = b[i] - _dot(A[i], u) <= tol
