@@ -574,10 +574,11 @@ class TorqueQP:
         if info != _SOLVED:
             self._initialised = False
             return u, _STATUS.get(info, "max_iter")
-        if not np.isfinite(u).all():
+        fault = _fault(u, self._u_max, A, b)
+        if fault == _NON_FINITE:
             self._initialised = False
             return u, "non_finite"
-        if np.any(np.abs(u) > self._u_max) or np.any(A @ u > b):
+        if fault == _VIOLATED:
             return u, "violated"
         if not (complementary or self._complementary()):
             return u, "max_iter"
@@ -711,6 +712,8 @@ _NO_SLOPE = np.empty((0, 0))
 """The ``slope`` argument of :func:`_torque_kernel` when d tau/dq is not wanted."""
 _BAD_ROWS, _INSIDE, _OUTSIDE = 0, 1, 2
 """What :func:`_rows_kernel` found."""
+_SOUND, _NON_FINITE, _VIOLATED = 0, 1, 2
+"""What :func:`_fault` found."""
 
 
 @numba.njit(cache=True)
@@ -1025,6 +1028,26 @@ def _one_active_row(
         if meets:
             return True
     return False
+
+
+@numba.njit(cache=True)
+def _fault(u: np.ndarray, u_max: np.ndarray, A: np.ndarray, b: np.ndarray) -> int:
+    """What is wrong with proxsuite's answer u (nu,) against the box and the rows ``A u <= b``.
+
+    Returns:
+        ``_NON_FINITE`` if an entry is not finite, ``_VIOLATED`` if it leaves the
+        box ``|u| <= u_max`` or breaks a row (untightened), else ``_SOUND``.
+    """
+    for i in range(u.shape[0]):
+        if not math.isfinite(u[i]):
+            return _NON_FINITE
+    for i in range(u.shape[0]):
+        if abs(u[i]) > u_max[i]:
+            return _VIOLATED
+    for i in range(A.shape[0]):
+        if _dot(A[i], u) > b[i]:
+            return _VIOLATED
+    return _SOUND
 
 
 @numba.njit(cache=True)

@@ -262,9 +262,10 @@ def test_warm_started_solves_track_a_moving_target(yardstick):
         assert np.allclose(res.u, cold.u, atol=1e-5), k
         check_limits(res.u, x, 20.0, ROBOT.head)
     assert qp.fallbacks == 0
-    # Guard: 20 reference workloads (tests/conftest.py), 3x the 6.3 measured.
+    # Guard: 5 reference workloads (tests/conftest.py), about 2.5x the 1.9 measured
+    # (6.3 before the numba kernels of torque_qp.py).
     ratio = np.median(times) / yardstick.unit
-    assert ratio < 20.0, f"{ratio:.1f} reference workloads"
+    assert ratio < 5.0, f"{ratio:.1f} reference workloads"
 
 
 def test_rejects_a_margin_wider_than_the_sole():
