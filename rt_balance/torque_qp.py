@@ -150,7 +150,7 @@ def foot_rows(
         ValueError: A shape, a non-finite value or a push off the link.
     """
     prev = np.array(u_prev, dtype=float)
-    lin = _linearise(robot, np.asarray(x, dtype=float), prev, float(p), float(r))
+    lin = _linearise(robot, np.array(x, dtype=float), prev, float(p), float(r))
     return _foot_arrays(robot, lin.f, lin.du, prev, cop_margin, f_offset)
 
 
@@ -177,7 +177,7 @@ def foot_rows_end(
         ValueError: A shape, a non-finite value or a push off the link.
     """
     prev = np.array(u_prev, dtype=float)
-    x = np.asarray(x, dtype=float)
+    x = np.array(x, dtype=float)
     lin = _linearise(robot, x, prev, float(p), float(r))
     f, du = _end_of_step(robot, x, prev, float(p), float(r), lin)
     return _foot_arrays(robot, f, du, prev, cop_margin, f_offset)
@@ -193,7 +193,7 @@ def _foot_arrays(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The foot rows A (3, nu), b (3,) of the force ``f + du (u - u_prev)`` shifted by f_offset."""
     if f_offset is not None:
-        f = f + np.asarray(f_offset, dtype=float)
+        f = f + np.array(f_offset, dtype=float)
     A, b = np.empty((3, robot.nu)), np.empty(3)
     _foot_kernel(f, du, u_prev, _foot_constants(robot.foot, cop_margin), A, b)
     return A, b
@@ -321,10 +321,10 @@ def joint_rows(
     """
     A, b = np.empty((2 * robot.nq, robot.nu)), np.empty(2 * robot.nq)
     _joint_kernel(
-        np.asarray(x, dtype=float),
-        np.asarray(u_prev, dtype=float),
-        np.asarray(a, dtype=float),
-        np.asarray(minv, dtype=float),
+        np.array(x, dtype=float),
+        np.array(u_prev, dtype=float),
+        np.array(a, dtype=float),
+        np.array(minv, dtype=float),
         _stop_constants(robot, brake, margin),
         A,
         b,
@@ -487,7 +487,8 @@ class TorqueQP:
             des = prev.copy()
         try:
             r_hat = min(max(float(r_hat), 0.0), self._r_max)
-            x_hat = np.asarray(x_hat, dtype=float)
+            # A copy of its own: contiguous and writable, the kernels' one type.
+            x_hat = np.array(x_hat, dtype=float)
             p_hat = float(p_hat)
             lin = _linearise(robot, x_hat, prev, p_hat, r_hat)
             f0, f1, du1 = lin.f, lin.f, lin.du
