@@ -268,6 +268,9 @@ def _end_of_step(
     ``a`` and ``M^-1`` at x taken from ``lin`` (:func:`_linearise` at the
     same point).
 
+    Args:
+        robot, x, u_prev, p, r: As :func:`_linearise`. lin: Its result at this point.
+
     Raises:
         ValueError: The state at the end of the step is not finite.
     """

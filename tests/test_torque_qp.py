@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog, minimize
 
 import rt_balance as rb
-from rt_balance.torque_qp import TorqueQP
+from rt_balance.torque_qp import TorqueQP, foot_rows, foot_rows_end
 from rt_balance.trajopt.problem import F_Z_MIN
 
 ROBOT = rb.Robot.paper()
@@ -325,6 +325,30 @@ def test_a_single_active_row_skips_proxsuite():
     assert res.status == "solved" and not res.fallback and "toe" in res.active
     assert qp.closed_forms == 1 and not qp._initialised  # proxsuite never ran
     check_limits(res.u, x, 0.0, ROBOT.head)
+
+
+@settings(max_examples=50, deadline=None)
+@given(x=states, push=pushes, u_prev=torques, offset=torques)
+def test_rows_follow_the_robots_force_and_step_derivatives(x, push, u_prev, offset):
+    """The QP's own linearisation gives the rows of Robot.ankle_force_derivatives chained
+    with Robot.step_derivatives (the end of the step: df/dx dx1/du + df/du at x1)."""
+    p, r = push
+    u_prev = np.clip(u_prev, -ROBOT.u_max, ROBOT.u_max)
+    f_offset = 0.01 * offset
+    step = ROBOT.step_derivatives(x, u_prev, p, r)
+    for rows, d, du in (
+        (foot_rows, ROBOT.ankle_force_derivatives(x, u_prev, p, r), None),
+        (foot_rows_end, ROBOT.ankle_force_derivatives(step.x_next, u_prev, p, r), step.fu),
+    ):
+        slope = d.du if du is None else d.dx @ du + d.du
+        c = d.f + f_offset - slope @ u_prev  # f(u) = c + slope u
+        h, toe, heel = ROBOT.foot.ankle_height, ROBOT.foot.toe - 0.001, ROBOT.foot.heel + 0.001
+        m_u = np.eye(ROBOT.nu)[0] - h * slope[0]
+        G = np.vstack((m_u - toe * slope[1], heel * slope[1] - m_u, -slope[1]))
+        g = np.array([toe * c[1] + h * c[0], -h * c[0] - heel * c[1], c[1] - F_Z_MIN])
+        A, b = rows(ROBOT, x, u_prev, p, r, 0.001, f_offset)
+        assert np.allclose(A, G, rtol=1e-10, atol=1e-10)
+        assert np.allclose(b, g, rtol=1e-10, atol=1e-8)
 
 
 @pytest.mark.parametrize("hip, speed", [(-1.5, -6.5), (-1.8, -5.0), (-2.0, -3.5)])
