@@ -211,7 +211,6 @@ class PushImm:
         np.fill_diagonal(self._pi, 1.0 - s.switch if n > 1 else 1.0)
         self._onset = chi2_quantile(s.onset_probability, self.nz)
         self._gate1 = chi2_quantile(s.gate_probability, 1)
-        self._predict = robot.predict_derivatives if s.rk4 else robot.step_derivatives
         self._F = np.repeat(np.eye(nm)[None], n, axis=0)
         self._Hs = np.zeros((n, self.nz, nm))
         self._Hs[:, :nq, :nq] = np.eye(nq)
@@ -294,24 +293,22 @@ class PushImm:
         ys, Ps, c = np.empty_like(self._ys), np.empty_like(self._Ps), np.empty(n)
         _mix_kernel(self._pi, self._mu, self._ys, self._Ps, c, ys, Ps)
         # Prediction (eqs. 13, 15, 16).
-        F = self._F
-        for j in range(n):
-            y = ys[j]
-            d = self._predict(y[:nx], u, y[nx], min(max(float(y[-1]), 0.0), r_max))
-            F[j, :nx, :nx] = d.fx
-            F[j, :nx, nx] = d.fp
-            F[j, :nx, nx + 1] = d.fr
-            ys[j, :nx] = d.x_next
+        F, nu = self._F, robot.nu
+        x_next, jac = robot.predict_derivatives_many(
+            ys[:, :nx], u, ys[:, nx], np.clip(ys[:, -1], 0.0, r_max), self.settings.rk4
+        )
+        F[:, :nx, :nx] = jac[:, :, :nx]
+        F[:, :nx, nx:] = jac[:, :, nx + nu :]
+        ys[:, :nx] = x_next
         # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
         _propagate_kernel(F, self.S, self.locations, self._anchor_var, ys, Ps)
         H, e = self._Hs, self._es
-        for j in range(n):
-            y = ys[j]
-            a = robot.ankle_force_derivatives(y[:nx], u, y[nx], min(max(float(y[-1]), 0.0), r_max))
-            H[j, nq:, :nx] = a.dx
-            H[j, nq:, nx] = a.dp
-            H[j, nq:, nx + 1] = a.dr
-            e[j, nq:] = z[nq:] - a.f
+        f, jac = robot.ankle_force_derivatives_many(
+            ys[:, :nx], u, ys[:, nx], np.clip(ys[:, -1], 0.0, r_max)
+        )
+        H[:, nq:, :nx] = jac[:, :, :nx]
+        H[:, nq:, nx:] = jac[:, :, nx + nu :]
+        e[:, nq:] = z[nq:] - f
         e[:, :nq] = z[:nq] - ys[:, :nq]
         e[:, ~usable] = 0.0
         idx = np.flatnonzero(usable)

@@ -485,19 +485,88 @@ class Robot:
             dv+/d. = T a_.  (+ I for v)       dq+/d. = dq/d. + T dv+/d.
         """
         self._check_state(x, u, p, r)
-        a, jac_a = self._accel_derivatives(x, u, p, r)
-        x_next = np.empty(self.nx)
-        _euler_state_kernel(x, a, self.T, x_next)
-        return self._euler_step(x_next, jac_a)
+        x_next, jac = np.empty(self.nx), np.empty((self.nx, self.nx + self.nu + 2))
+        self._step_into(x, u, p, r, False, x_next, jac)
+        return self._step_record(x_next, jac)
 
-    def _euler_step(self, x_next: np.ndarray, jac_a: np.ndarray) -> StepDerivatives:
-        """``x_next`` (nx,) with the Euler step's Jacobians from the accelerations' ``jac_a``."""
+    def _step_record(self, x_next: np.ndarray, jac: np.ndarray) -> StepDerivatives:
+        """The :class:`StepDerivatives` of ``x_next`` (nx,) and ``jac`` (nx, nx + nu + 2)."""
         nx, nu = self.nx, self.nu
-        jac = np.empty((nx, jac_a.shape[1]))
-        _euler_jacobian_kernel(jac_a, self.T, jac)
         return StepDerivatives(
             x_next, jac[:, :nx], jac[:, nx : nx + nu], jac[:, nx + nu], jac[:, nx + nu + 1]
         )
+
+    def _step_into(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        p: float,
+        r: float,
+        rk4: bool,
+        x_next: np.ndarray,
+        jac: np.ndarray,
+    ) -> None:
+        """The next state (by RK4 or eq. 2) and the Euler step's Jacobians, unchecked.
+
+        Into ``x_next`` (nx,) and ``jac`` (nx, nx + nu + 2) ``[fx | fu | fp | fr]``.
+        """
+        a, jac_a = self._accel_derivatives(x, u, p, r)
+        _euler_jacobian_kernel(jac_a, self.T, jac)
+        if not rk4:
+            _euler_state_kernel(x, a, self.T, x_next)
+            return
+        nq, h = self.nq, self.T
+        model, data = self.model, self.data
+        rates = np.empty((4, self.nx))
+        rates[0, :nq] = x[nq:]
+        rates[0, nq:] = a
+        s, tau = np.empty(self.nx), np.empty(nq)
+        p, r = float(p), float(r)
+        for i, c in enumerate((0.5 * h, 0.5 * h, h)):
+            _rk4_stage_kernel(x, rates[i], c, u, p, r, self._chain, self.push_link, s, tau)
+            rates[i + 1, :nq] = s[nq:]
+            rates[i + 1, nq:] = pin.aba(model, data, s[:nq], s[nq:], tau)
+        _rk4_sum_kernel(x, rates, h, x_next)
+
+    def predict_derivatives_many(
+        self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray, rk4: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict_derivatives` (or, ``rk4`` False, :meth:`step_derivatives`) at n points.
+
+        For a bank of filters sharing the torque: one check for all the points.
+
+        Args:
+            xs: (n, nx) states. u: (nu,) torque [N m]. p, r: (n,) pushes [N], locations [m].
+
+        Returns:
+            x_next (n, nx) and jac (n, nx, nx + nu + 2) ``[fx | fu | fp | fr]``.
+
+        Raises:
+            ValueError: A shape, a non-finite value or a push off the link.
+        """
+        p, r = self._check_many(xs, u, p, r)
+        n = xs.shape[0]
+        x_next, jac = np.empty((n, self.nx)), np.empty((n, self.nx, self.nx + self.nu + 2))
+        for j in range(n):
+            self._step_into(xs[j], u, p[j], r[j], rk4, x_next[j], jac[j])
+        return x_next, jac
+
+    def _check_many(
+        self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray
+    ) -> tuple[list[float], list[float]]:
+        """``p`` and ``r`` as lists of floats, once xs (n, nx), u (nu,), p, r (n,) are checked."""
+        n = xs.shape[0] if xs.ndim == 2 else -1
+        if xs.shape != (n, self.nx) or u.shape != (self.nu,) or not p.shape == r.shape == (n,):
+            raise ValueError(
+                f"need xs (n, {self.nx}), u ({self.nu},), p and r (n,), got {xs.shape}, "
+                f"{u.shape}, {p.shape} and {r.shape}."
+            )
+        if not math.isfinite(float(xs.sum()) + sum(u.tolist())):
+            raise ValueError("state or control is not finite.")
+        ps, rs = p.tolist(), r.tolist()
+        for pj, rj in zip(ps, rs, strict=True):
+            self.check_push(pj, rj)
+        return ps, rs
 
     def predict_derivatives(
         self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0
@@ -519,21 +588,9 @@ class Robot:
             ``x_next`` (nx,) by RK4, ``fx``, ``fu``, ``fp``, ``fr`` as :meth:`step_derivatives`.
         """
         self._check_state(x, u, p, r)
-        nq, h = self.nq, self.T
-        model, data = self.model, self.data
-        a, jac_a = self._accel_derivatives(x, u, p, r)
-        rates = np.empty((4, self.nx))
-        rates[0, :nq] = x[nq:]
-        rates[0, nq:] = a
-        s, tau = np.empty(self.nx), np.empty(nq)
-        p, r = float(p), float(r)
-        for i, c in enumerate((0.5 * h, 0.5 * h, h)):
-            _rk4_stage_kernel(x, rates[i], c, u, p, r, self._chain, self.push_link, s, tau)
-            rates[i + 1, :nq] = s[nq:]
-            rates[i + 1, nq:] = pin.aba(model, data, s[:nq], s[nq:], tau)
-        x_next = np.empty(self.nx)
-        _rk4_sum_kernel(x, rates, h, x_next)
-        return self._euler_step(x_next, jac_a)
+        x_next, jac = np.empty(self.nx), np.empty((self.nx, self.nx + self.nu + 2))
+        self._step_into(x, u, p, r, True, x_next, jac)
+        return self._step_record(x_next, jac)
 
     # --------------------------------------------------------------- ankle force
 
@@ -560,16 +617,9 @@ class Robot:
         dynamics derivatives chained with the ABA derivatives.
         """
         self._check_state(x, u, p, r)
-        nq, nx, nu = self.nq, self.nx, self.nu
-        a, jac_a = self._accel_derivatives(x, u, p, r)
-        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(
-            self.model, self.data, x[:nq], x[nq:], a
-        )
-        jac = np.empty((2, jac_a.shape[1]))
-        f = np.empty(2)
-        _force_kernel(
-            h_q, h_v, h_a, jac_a, self.data.dhg.linear, float(p), self.total_mass * self.g, f, jac
-        )
+        nx, nu = self.nx, self.nu
+        f, jac = np.empty(2), np.empty((2, nx + nu + 2))
+        a, jac_a = self._force_into(x, u, p, r, f, jac)
         return AnkleForceDerivatives(
             f,
             jac[:, :nx],
@@ -579,6 +629,44 @@ class Robot:
             a,
             jac_a[:, nx : nx + nu],
         )
+
+    def _force_into(
+        self, x: np.ndarray, u: np.ndarray, p: float, r: float, f: np.ndarray, jac: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The ankle force into ``f`` (2,), its Jacobian into ``jac`` (2, nx + nu + 2), unchecked.
+
+        Returns the accelerations (nv,) and their Jacobian (nv, nx + nu + 2).
+        """
+        nq = self.nq
+        a, jac_a = self._accel_derivatives(x, u, p, r)
+        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(
+            self.model, self.data, x[:nq], x[nq:], a
+        )
+        _force_kernel(
+            h_q, h_v, h_a, jac_a, self.data.dhg.linear, float(p), self.total_mass * self.g, f, jac
+        )
+        return a, jac_a
+
+    def ankle_force_derivatives_many(
+        self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`ankle_force_derivatives` at n points sharing u, with one check for all.
+
+        Args:
+            xs: (n, nx) states. u: (nu,) torque [N m]. p, r: (n,) pushes [N], locations [m].
+
+        Returns:
+            f (n, 2) [N] and jac (n, 2, nx + nu + 2) ``[df/dx | df/du | df/dp | df/dr]``.
+
+        Raises:
+            ValueError: A shape, a non-finite value or a push off the link.
+        """
+        p, r = self._check_many(xs, u, p, r)
+        n = xs.shape[0]
+        f, jac = np.empty((n, 2)), np.empty((n, 2, self.nx + self.nu + 2))
+        for j in range(n):
+            self._force_into(xs[j], u, p[j], r[j], f[j], jac[j])
+        return f, jac
 
     def step_and_force(
         self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0
