@@ -39,7 +39,13 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   as much as its sensor noise, and linearised along the true motion the push
   stays uncertain by more than 10 N for the first 0.25 s; with this one it is
   within 3 N after 20 ms. ``P0`` says the robot starts at rest (3 mrad,
-  0.01 rad/s). The force rows get a linearisation allowance of 0.05 N.
+  0.01 rad/s). The force rows get a linearisation allowance of 0.1 N. With
+  0.05 N the library controller lost the 50 N head pulse on 4 of 14 seeds and
+  the 55 N head push on 2 of 6; with 0.1 N both hold on every seed (0.2 N
+  loses the 60 N push). It also halves the over-confidence: over 4 x 50
+  Monte-Carlo runs of the bank's own model the ANEES is 5-16 (9-34 with
+  0.05 N) against 6 for a consistent filter; the excess comes from the few
+  runs in 50 where the bank takes the wrong location first.
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
   squared exceeds the ``onset_probability`` chi-square quantile, or a
   component would fail the gate, the update is redone with the push variance
@@ -52,12 +58,14 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   starting is found in that step instead of being crept up to at 1 N per
   step, or gated and the filter re-initialised.
 
-Measured with the library controller on the true state driving the plant
-and this filter riding along (paper noise, seeds 0-2): after a push changes,
-``p`` stays within 2 N and ``r`` within 0.05 m from 0.06-0.6 s on (mean; the
-slowest seed of the 42 N push 1.7 s, of the 50 N pulse's end 2.8 s), and the
-state lies within 3 sigma 91-100 % of the time. Four modes cost about four
-EKF steps.
+Measured on the paper's three scenarios (tests/test_estimator.py, paper
+noise, seeds 1-2): from 0.5 s after each change ``p`` stays within 1.3 N and
+``r`` within 0.02 m, and the state lies within 3 sigma 92-99 % of the time. At
+a push's onset from standing the bank can first take the other hypothesis (a
+backward push low on the torso for a forward one at the head: the mode
+probabilities wander while there is no push to locate) and re-initialises
+once when the ankle force keeps disagreeing, 40 ms later. Four modes cost
+about three EKF steps.
 
 Hardening as in :class:`~rt_balance.estimator.Ekf`: Joseph-form updates kept
 symmetric; non-finite, absurd or stuck components dropped; a component whose
@@ -133,7 +141,7 @@ class PushImmSettings:
     location_std: float = 0.01
     angle_noise: float = 0.01
     force_noise: float = 0.01
-    force_model_std: float = 0.05
+    force_model_std: float = 0.1
     initial_std: tuple[float, float, float] = (0.003, 0.01, 20.0)
     switch: float = 0.01
     mode_floor: float = 1e-4
@@ -247,6 +255,14 @@ class PushImm:
     def mode_probabilities(self) -> np.ndarray:
         """(locations,) the probability of each push location ``r_i`` (a copy)."""
         return self._mu.copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """(ny, ny) the mixture's covariance ``sum_j mu_j (P_j + dy_j dy_j')`` about its mean."""
+        dy = self._ys - self._mu @ self._ys
+        return np.einsum("j,jab->ab", self._mu, self._Ps) + np.einsum(
+            "j,ja,jb->ab", self._mu, dy, dy
+        )
 
     # ------------------------------------------------------------------- step
 
