@@ -46,12 +46,12 @@ def test_papers_scenarios_keep_balance_with_estimation(library, name, seed):
 
 # Backward constant head pushes (negative p), 5 s, as the README's held-push figures
 # are measured. The bisection over optimal trajectories recovers from 40.9 N; the
-# library holds 38.7 N with the true state (seed 0) but only 33.0 N with the
-# estimator: the estimate needs three steps to tell a backward push at the head
-# from a forward one low on the torso (+3.2, +14.3, -8.3 N for -36 N), and from the
-# state those steps leave no trajectory recovers from -38 N (the optimiser's
+# library holds 38.7 N with the true state (seed 0) but only 34.5 N with the
+# estimator: the estimate needs two steps to tell a backward push at the head
+# from a forward one low on the torso (+3.2, +11.1 N for -36 N), and from the
+# state such steps leave no trajectory recovers from -38 N (the optimiser's
 # verdict), from -37 N one does. These guard today's figures, 1 N below them.
-BACKWARD_HELD_WITH_ESTIMATOR = -32.0
+BACKWARD_HELD_WITH_ESTIMATOR = -33.5
 BACKWARD_HELD_WITH_TRUTH = -38.0
 
 
