@@ -1,6 +1,9 @@
 """Controller step timing over >= 10^4 steps: EKF, lookup, feedback, QP; then with recording.
 
-Run: ``python benchmarks/bench_controller.py [--steps N] [--library PATH]``.
+Run: ``python benchmarks/bench_controller.py [--steps N] [--library PATH] [--estimator ekf]``.
+
+The estimator is the controller's default IMM (``PushImm``), or with
+``--estimator ekf`` the paper's single EKF; its row is named "EKF step" either way.
 
 The controller runs closed loop on the simulated robot under the paper's 42 N
 constant head push, in episodes of 500 steps (restarted at a fall), so the
@@ -29,6 +32,7 @@ from _timing import table
 
 import rt_balance as rb
 from rt_balance.controllers import BalanceController
+from rt_balance.estimator import Ekf
 from rt_balance.library.store import TrajectoryLibrary, existing_default
 from rt_balance.loop import quiet_gc
 from rt_balance.plant import PushProfile, SimulatedRobot
@@ -49,10 +53,15 @@ def _timed(obj: object, name: str, sink: list[float]) -> None:
 
 
 def bench(
-    robot: rb.Robot, library: TrajectoryLibrary, steps: int, record: Path | None
+    robot: rb.Robot, library: TrajectoryLibrary, steps: int, record: Path | None, estimator: str
 ) -> dict[str, np.ndarray]:
-    """Times [s] of every step (and of its parts) over ``steps`` closed-loop steps."""
-    ctrl = BalanceController(robot, library)
+    """Times [s] of every step (and of its parts) over ``steps`` closed-loop steps.
+
+    ``estimator``: "imm" (the controller's default, :class:`PushImm`) or "ekf"
+    (the paper's single :class:`Ekf`).
+    """
+    est = Ekf(robot) if estimator == "ekf" else None
+    ctrl = BalanceController(robot, library, estimator=est)
     parts: dict[str, list[float]] = {"EKF step": [], "library lookup": [], "torque QP": []}
     _timed(ctrl.estimator, "step", parts["EKF step"])
     _timed(library, "lookup", parts["library lookup"])
@@ -121,6 +130,12 @@ def main() -> None:
     parser.add_argument(
         "--library", help="library file (default: the default library already built or shipped)"
     )
+    parser.add_argument(
+        "--estimator",
+        choices=("imm", "ekf"),
+        default="imm",
+        help="the controller's default IMM, or the paper's single EKF",
+    )
     args = parser.parse_args()
     robot = rb.Robot.paper()
     path = args.library or existing_default(robot)
@@ -130,9 +145,9 @@ def main() -> None:
             "run 'rt-balance library build' or pass --library."
         )
     library = TrajectoryLibrary.load(path, robot)
-    plain = bench(robot, library, args.steps, None)
+    plain = bench(robot, library, args.steps, None, args.estimator)
     with tempfile.TemporaryDirectory() as tmp:
-        recorded = bench(robot, library, args.steps, Path(tmp) / "bench.rrd")
+        recorded = bench(robot, library, args.steps, Path(tmp) / "bench.rrd", args.estimator)
     rows = [
         ("EKF step", plain["EKF step"]),
         ("library lookup", plain["library lookup"]),
@@ -149,7 +164,10 @@ def main() -> None:
         "controller step, CPU time": "p99 <= 500 us",
         "controller step + recording, CPU time": "p99 <= 2000 us",
     }
-    print(f"library: {library.size} trajectories; load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"library: {library.size} trajectories; estimator {args.estimator}; "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
     print(table(rows, unit="us", goals=goals))
     for name, run in (("plain", plain), ("with recording", recorded)):
         pauses = run["gc"]
