@@ -77,7 +77,7 @@ import numpy as np
 import pinocchio as pin
 import proxsuite
 
-from rt_balance.robot import Foot, Robot
+from rt_balance.robot import Foot, Robot, _euler_state_kernel
 from rt_balance.trajopt.problem import F_Z_MIN
 
 __all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "joint_rows", "limit_names"]
@@ -245,8 +245,8 @@ def _linearise(
     robot.check_push(p, r)
     model, data = robot.model, robot.data
     q, v = x[:nq], x[nq:]
-    tau = np.empty(nq)
-    _torque_kernel(q, u_prev, p, r, robot.lengths, robot.push_link, tau, _NO_SLOPE)
+    tau = robot._push_torque(q, p, r)
+    tau += u_prev
     minv = pin.computeABADerivatives(model, data, q, v, tau)[2].copy()
     a = data.ddq.copy()
     _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)
@@ -275,12 +275,14 @@ def _end_of_step(
         ValueError: The state at the end of the step is not finite.
     """
     nq, T = robot.nq, robot.T
-    x1, tau, w = np.empty(robot.nx), np.empty(nq), np.empty((nq, nq))
-    _end_state_kernel(x, lin.a, u_prev, p, r, robot.lengths, robot.push_link, T, x1, tau, w)
+    x1 = np.empty(robot.nx)
+    _euler_state_kernel(x, lin.a, T, x1)
     if not math.isfinite(sum(x1.tolist())):
         raise ValueError("the state at the end of the step is not finite.")
     model, data = robot.model, robot.data
     q, v = x1[:nq], x1[nq:]
+    tau, w = robot._push_terms(q, p, r)
+    tau += u_prev
     a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
     da = np.empty((nq, robot.nu))
     _end_accel_kernel(a_q, a_v, minv, w, lin.minv, T, da)
@@ -712,8 +714,6 @@ def _least_violation(
 # joints. The rows, checks and closed form do the arithmetic of the plain-float
 # Python they replaced, in the same order.
 
-_NO_SLOPE = np.empty((0, 0))
-"""The ``slope`` argument of :func:`_torque_kernel` when d tau/dq is not wanted."""
 _BAD_ROWS, _INSIDE, _OUTSIDE = 0, 1, 2
 """What :func:`_rows_kernel` found."""
 _SOUND, _NON_FINITE, _VIOLATED = 0, 1, 2
@@ -730,86 +730,22 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
-def _torque_kernel(
-    q: np.ndarray,
-    u: np.ndarray,
-    p: float,
-    r: float,
-    lengths: np.ndarray,
-    k: int,
-    tau: np.ndarray,
-    slope: np.ndarray,
-) -> None:
-    """The joint torques with the push, ``tau = u + J_c^T F`` (nq,) [N m], and its d/dq.
-
-    The conventions of :meth:`Robot._push_terms` (``F = (p, 0)`` horizontal in
-    the world at ``r`` [m] up the pushed link ``k``, ``lengths`` (nq,) [m]):
-    with the joints ``o_i`` and the push point ``c`` taken from the ankle, for
-    joints ``i, j <= k``::
-
-        tau_i = u_i + p (o_iz - c_z)        d tau_i/dq_j = p (o_max(i,j),x - c_x)
-
-    ``slope`` (nq, nq) [N m / rad] receives ``d tau/dq`` unless it is empty.
-    """
-    n = q.shape[0]
-    reach, height = np.zeros(k + 2), np.zeros(k + 2)
-    phi = 0.0
-    for j in range(k + 1):
-        phi += q[j]
-        arm = lengths[j] if j < k else r
-        reach[j + 1] = reach[j] - arm * math.sin(phi)
-        height[j + 1] = height[j] + arm * math.cos(phi)
-    for i in range(n):
-        tau[i] = u[i] + p * (height[i] - height[k + 1]) if i <= k else u[i]
-    if slope.shape[0] == n:
-        for i in range(n):
-            for j in range(n):
-                inside = i <= k and j <= k
-                slope[i, j] = p * (reach[max(i, j)] - reach[k + 1]) if inside else 0.0
-
-
-@numba.njit(cache=True)
-def _end_state_kernel(
-    x: np.ndarray,
-    a: np.ndarray,
-    u: np.ndarray,
-    p: float,
-    r: float,
-    lengths: np.ndarray,
-    k: int,
-    T: float,
-    x1: np.ndarray,
-    tau: np.ndarray,
-    slope: np.ndarray,
-) -> None:
-    """The state ``x1`` (nx,) one Euler step of eq. (2) after x, and the torques there.
-
-    ``a`` (nv,) the accelerations at x; ``tau`` (nq,) and ``slope`` (nq, nq) as
-    :func:`_torque_kernel` at x1.
-    """
-    n = a.shape[0]
-    for i in range(n):
-        x1[n + i] = x[n + i] + T * a[i]
-        x1[i] = x[i] + T * x1[n + i]
-    _torque_kernel(x1[:n], u, p, r, lengths, k, tau, slope)
-
-
-@numba.njit(cache=True)
 def _end_accel_kernel(
     a_q: np.ndarray,
     a_v: np.ndarray,
     minv1: np.ndarray,
-    slope: np.ndarray,
+    w: np.ndarray,
     minv: np.ndarray,
     T: float,
     da: np.ndarray,
 ) -> None:
     """``da`` (nv, nu): the total derivative in u of the accelerations at the step's end.
 
-    ``da = (a_q + M1^-1 slope) dq1/du + a_v dv1/du + M1^-1`` with Pinocchio's ABA
-    derivatives ``a_q``, ``a_v``, ``M1^-1`` at x1 (each (nv, nv)), the push's
-    ``slope`` d tau/dq there and ``dv1/du = T M^-1``, ``dq1/du = T^2 M^-1`` from
-    ``minv`` (nv, nu) at the start.
+    ``da = (a_q + M1^-1 d tau/dq) dq1/du + a_v dv1/du + M1^-1`` with Pinocchio's
+    ABA derivatives ``a_q``, ``a_v``, ``M1^-1`` at x1 (each (nv, nv)), the push's
+    ``d tau/dq`` there (the first nq columns of ``w`` (nq, nq + 2) of
+    :meth:`Robot._push_terms`) and ``dv1/du = T M^-1``, ``dq1/du = T^2 M^-1``
+    from ``minv`` (nv, nu) at the start.
     """
     n, nu = minv.shape
     for i in range(n):
@@ -818,7 +754,7 @@ def _end_accel_kernel(
             for m in range(n):
                 push = 0.0
                 for j in range(n):
-                    push += minv1[i, j] * slope[j, m]
+                    push += minv1[i, j] * w[j, m]
                 acc += (a_q[i, m] + push) * (T * T * minv[m, c]) + a_v[i, m] * (T * minv[m, c])
             da[i, c] = acc
 
