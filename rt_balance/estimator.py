@@ -58,7 +58,12 @@ from typing import Literal
 
 import numpy as np
 
-from rt_balance.kalman import innovation_covariance, joseph_update, predict_anchored
+from rt_balance.kalman import (
+    innovation_covariance,
+    joseph_update,
+    onto_interval,
+    predict_anchored,
+)
 from rt_balance.robot import Robot
 
 __all__ = ["Ekf", "EkfSettings", "Estimate", "chi2_quantile", "paper_noise"]
@@ -505,15 +510,9 @@ class Ekf:
                 y, P = y_new, P_new
         if not used.any():
             P = 0.5 * (P + P.T)  # exactly symmetric without an update too
-        r_new = float(y[nx + 1])
-        if not 0.0 <= r_new <= self.r_max:
-            # Project onto the link along the covariance (the estimate projection
-            # of constrained Kalman filtering): p and x move with r as they are
-            # correlated with it, which a bare clamp would leave inconsistent.
-            bound = min(max(r_new, 0.0), self.r_max)
-            if P[-1, -1] > 0.0:
-                y = y - P[:, -1] * ((r_new - bound) / P[-1, -1])
-            y[nx + 1] = bound
+        if not 0.0 <= float(y[nx + 1]) <= self.r_max:
+            y = y.copy()
+            onto_interval(y, P, 0.0, self.r_max)  # r onto the link; p and x move with it
         self._y, self._P = y, P
         result = (nis, e, used, gated)
         if gated:

@@ -18,7 +18,14 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["cho_solve", "cholesky", "innovation_covariance", "joseph_update", "predict_anchored"]
+__all__ = [
+    "cho_solve",
+    "cholesky",
+    "innovation_covariance",
+    "joseph_update",
+    "onto_interval",
+    "predict_anchored",
+]
 
 
 @numba.njit(cache=True)
@@ -116,3 +123,22 @@ def joseph_update(
     Pn = A @ P @ A.T + K @ T[idx][:, idx] @ K.T
     Pn = 0.5 * (Pn + Pn.T)
     return y + (PHt @ w)[:, 0], Pn, np.sum(eu * w), 2.0 * np.sum(np.log(np.diag(L)))
+
+
+@numba.njit(cache=True)
+def onto_interval(y: np.ndarray, P: np.ndarray, lo: float, hi: float) -> None:
+    """``y[-1]`` onto ``[lo, hi]`` along the covariance P (ny, ny), in place on y (ny,).
+
+    The estimate projection of constrained Kalman filtering: the other
+    components move with the last as far as they are correlated with it,
+    which a bare clamp would leave inconsistent.
+    """
+    last = y.shape[0] - 1
+    value = y[last]
+    bound = min(max(value, lo), hi)
+    if value != bound:
+        if P[last, last] > 0.0:
+            shift = (value - bound) / P[last, last]
+            for a in range(last + 1):
+                y[a] -= P[a, last] * shift
+        y[last] = bound

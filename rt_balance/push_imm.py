@@ -91,6 +91,7 @@ from rt_balance.kalman import (
     cholesky,
     innovation_covariance,
     joseph_update,
+    onto_interval,
     predict_anchored,
 )
 from rt_balance.robot import Robot
@@ -301,8 +302,9 @@ class PushImm:
     ) -> tuple[float, np.ndarray, np.ndarray, int]:
         """Mix, predict, test for an onset, gate and update every mode.
 
-        The robot calls go mode by mode; the covariance algebra runs in the
-        compiled kernels below, on (modes, ny, ny) stacks.
+        The robot is called once for the bank (:meth:`Robot.predict_derivatives_many`,
+        :meth:`Robot.ankle_force_derivatives_many`); the covariance algebra runs in
+        the compiled kernels below, on (modes, ny, ny) stacks.
         """
         robot, nq, nx, r_max = self.robot, self.nq, self.nx, self.r_max
         n = len(self.locations)
@@ -328,8 +330,7 @@ class PushImm:
         e[:, :nq] = z[:nq] - ys[:, :nq]
         e[:, ~usable] = 0.0
         idx = np.flatnonzero(usable)
-        nis = np.empty(n)
-        best = _nis_kernel(Ps, H, self.T, e, idx, nis) if idx.size else 0.0
+        best = _nis_kernel(Ps, H, self.T, e, idx) if idx.size else 0.0
         gated_mask = np.zeros(self.nz, dtype=bool)
         _gate_kernel(c, Ps, H, self.T, e, idx, self._gate1, gated_mask)
         if best > self._onset or gated_mask.any():
@@ -468,22 +469,19 @@ def _propagate_kernel(
 
 @numba.njit(cache=True)
 def _nis_kernel(
-    Ps: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray, nis: np.ndarray
+    Ps: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray
 ) -> float:
-    """Each mode's normalised innovation squared on the components ``idx``, into ``nis`` (n,).
+    """The smallest normalised innovation squared of the modes on the components ``idx``.
 
-    Returns the smallest (``inf`` for a mode whose innovation covariance is
-    not positive definite).
+    A mode whose innovation covariance is not positive definite counts as ``inf``.
     """
     best = math.inf
     for j in range(Ps.shape[0]):
         _, Sn = innovation_covariance(Ps[j], H[j], T, idx)
         L, ok = cholesky(Sn)
-        nis[j] = math.inf
         if ok:
             eu = e[j][idx].reshape(-1, 1)
-            nis[j] = np.sum(eu * cho_solve(L, eu))
-        best = min(best, nis[j])
+            best = min(best, np.sum(eu * cho_solve(L, eu)))
     return best
 
 
@@ -540,8 +538,7 @@ def _update_kernel(
     ``mode_floor``. Returns the NIS mixed by ``c`` (``nan`` if an innovation
     covariance is not positive definite; 0 with no component).
     """
-    n, ny = ys.shape
-    last = ny - 1
+    n = ys.shape[0]
     loglik = np.zeros(n)
     nis_out = 0.0
     for j in range(n):
@@ -556,11 +553,7 @@ def _update_kernel(
         else:
             P = 0.5 * (P + P.T)
         Ps[j] = P
-        r = ys[j, last]
-        bound = min(max(r, 0.0), r_max)
-        if r != bound and P[last, last] > 0.0:
-            ys[j] -= P[:, last] * ((r - bound) / P[last, last])
-            ys[j, last] = bound
+        onto_interval(ys[j], P, 0.0, r_max)
     for j in range(n):
         loglik[j] += math.log(max(c[j], 1e-300))
     w = np.exp(loglik - loglik.max())
