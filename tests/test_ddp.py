@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from rt_balance.robot import Robot
-from rt_balance.trajopt.ddp import DdpSettings, _Ddp, _Step, policy_rollout, solve_ddp
+from rt_balance.trajopt.ddp import (
+    DdpSettings,
+    _command_kernel,
+    _Ddp,
+    _Step,
+    policy_rollout,
+    solve_ddp,
+)
 from rt_balance.trajopt.optimal import optimal_trajectory
 from rt_balance.trajopt.problem import Problem, Status
 from rt_balance.trajopt.small_qp import active_set_law, solve_small_qp
@@ -125,17 +132,85 @@ def test_combined_robot_calls_match_the_per_knot_ones(robot):
 
 
 def test_forward_pass_step_matches_the_robot(robot):
-    """The forward pass's unchecked step is Robot.step_and_force, pushed or not."""
+    """The forward pass's unchecked knot is Robot.step_and_force and Problem.foot_values."""
     rng = np.random.default_rng(6)
-    step = _Step(robot)
+    problem = Problem.build(robot, np.zeros(robot.nx), (0.0, 0.0), 5)
+    margin = 1e-6
+    step = _Step(problem, margin)
+    u, tau, x_next, f = np.empty(2), np.empty(2), np.empty(4), np.empty(2)
     for k in range(30):
         x = np.concatenate((rng.uniform(robot.q_lower, robot.q_upper), rng.uniform(-2, 2, 2)))
-        u = rng.uniform(-robot.u_max, robot.u_max)
+        u_ff = rng.uniform(-1.2 * robot.u_max, 1.2 * robot.u_max)  # some beyond the box
         p, r = (0.0, 0.0) if k < 3 else (rng.uniform(-80.0, 80.0), rng.uniform(0.0, robot.head))
-        x_next, fx, fz = step(x, u, p, r)
+        G = rng.normal(size=(2, 4)) if k % 2 else np.zeros((2, 4))
+        x_nom = x + rng.normal(scale=0.01, size=4)
+        _command_kernel(x, u_ff, G, x_nom, problem.u_max, p, r, step.chain, step.link, u, tau)
+        want_u = np.clip(u_ff + G @ (x - x_nom), -problem.u_max, problem.u_max)
+        np.testing.assert_allclose(u, want_u, rtol=1e-14, atol=1e-12)
+        worst = step(x, u, tau, p, x_next, f)
         want_x, want_f = robot.step_and_force(x, u, p, r)
         np.testing.assert_allclose(x_next, want_x, rtol=1e-13, atol=1e-12)
-        np.testing.assert_allclose([fx, fz], want_f, rtol=1e-13, atol=1e-9)
+        np.testing.assert_allclose(f, want_f, rtol=1e-13, atol=1e-9)
+        rows = problem.foot_values(u, want_f)
+        assert worst == pytest.approx(rows.max() + margin, rel=1e-12, abs=1e-9)
+
+
+def test_forward_pass_projection_is_the_small_qp_on_the_exact_foot_rows(robot):
+    """_Step.project: the torques nearest u (H metric) meeting the box and the foot rows.
+
+    Checked against solve_small_qp on rows built from Robot.ankle_force_control_jacobian,
+    and by stepping the robot at the projected torques.
+    """
+    rng = np.random.default_rng(11)
+    problem = Problem.build(robot, np.zeros(robot.nx), (0.0, 0.0), 5)
+    margin = 1e-6
+    step = _Step(problem, margin)
+    box = np.vstack((np.eye(2), -np.eye(2)))
+    u, tau, x_next, f = np.empty(2), np.empty(2), np.empty(4), np.empty(2)
+    projected = infeasible = 0
+    for j in range(1500):
+        # One state in three spins fast enough to lift the foot whatever the torques.
+        spin = 1.0 if j % 3 else 8.0
+        x = np.concatenate((rng.uniform(-0.3, 0.3, 2), rng.uniform(-spin, spin, 2)))
+        p = rng.uniform(-150.0, 150.0)
+        u_ff = rng.uniform(-problem.u_max, problem.u_max)
+        L = rng.normal(size=(2, 2))
+        H = L @ L.T + 0.1 * np.eye(2)
+        _command_kernel(
+            x,
+            u_ff,
+            np.zeros((2, 4)),
+            x,
+            problem.u_max,
+            p,
+            robot.head,
+            step.chain,
+            step.link,
+            u,
+            tau,
+        )
+        if step(x, u, tau, p, x_next, f) <= 0.0:
+            continue
+        u_before, push_tau = u.copy(), tau - u
+        D = robot.ankle_force_control_jacobian(x[:2])
+        rows = problem.foot_jacobians(np.zeros((2, 0)), D)[1]
+        c = problem.foot_values(u_before, f) + margin
+        A = np.vstack((box, rows))
+        b = np.concatenate((problem.u_max - u_before, problem.u_max + u_before, -c))
+        want = solve_small_qp(H, np.linalg.inv(H), np.zeros(2), A, b)
+        ok = step.project(x, u, tau, f, H, np.linalg.inv(H), problem.u_max)
+        assert ok == (want is not None)
+        if not ok:
+            infeasible += 1
+            np.testing.assert_array_equal(u, u_before)
+            continue
+        projected += 1
+        want_u = np.clip(u_before + want.x, -problem.u_max, problem.u_max)
+        np.testing.assert_allclose(u, want_u, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(tau - u, push_tau, atol=1e-9)
+        assert np.all(np.abs(u) <= problem.u_max)
+        assert step(x, u, tau, p, x_next, f) <= 1e-9
+    assert projected > 100 and infeasible > 10, (projected, infeasible)
 
 
 def test_policy_rollout_reproduces_its_own_trajectory_and_keeps_the_limits(robot, head42):

@@ -50,10 +50,11 @@ fails, and falls after an accepted step.
 
 Cost: the linearisation and the cost terms are batched over the knots; the
 backward recursion, which is not, runs compiled by numba (``_backward_kernel``,
-with the knot QPs of small_qp.py): 3 ms of CPU at 300 knots with the cost
-terms, measured at load 5 (43 ms wall at load 1 in Python before); the forward pass
-steps each knot with two Pinocchio calls (``_Step``) and costs most of an
-iteration.
+with the knot QPs of small_qp.py), and so do the forward pass's per-knot
+feedback, Euler step, foot rows and projection (``_Step``), around its two
+Pinocchio calls a knot. ``python benchmarks/bench_trajopt.py`` at 300 knots:
+backward pass 2 ms, forward pass 5 ms (16 ms with the step in Python), the
+linearisation 6-7 ms, five times that with the second derivatives.
 """
 
 from __future__ import annotations
@@ -68,9 +69,9 @@ import numpy as np
 import pinocchio as pin
 
 from rt_balance.cost import lqr
-from rt_balance.robot import Equilibrium, Robot
+from rt_balance.robot import Equilibrium, _euler_state_kernel, _push_torque_kernel
 from rt_balance.trajopt.problem import F_Z_MIN, Problem, Status, TrajectoryResult
-from rt_balance.trajopt.small_qp import law_kernel, qp_kernel, solve_small_qp
+from rt_balance.trajopt.small_qp import law_kernel, qp_kernel
 
 __all__ = ["DdpSettings", "lqr_guess", "policy_rollout", "solve_ddp"]
 
@@ -175,34 +176,82 @@ def lqr_guess(problem: Problem) -> np.ndarray:
 
 
 class _Step:
-    """The discrete step of eq. (2) and the ankle force at one point, for the forward pass.
+    """The discrete step of eq. (2), the ankle force and the foot rows at one knot.
 
-    :meth:`Robot.step_and_force` less its input checks and array bookkeeping,
-    which cost more than the two Pinocchio calls in a loop over the knots: the
-    rollout's states are checked once, after the loop, and the push by
-    :meth:`Problem.build`.
+    The forward pass's inner loop: two Pinocchio calls (ABA, the centre of mass's
+    acceleration) between compiled kernels that do the rest in place, with no
+    input checks (the rollout's states are checked once, after the loop, and the
+    push by :meth:`Problem.build`). ``consts`` packs the scalars the kernels
+    need: T [s], m [kg], m g [N], the ankle height h [m], the toe and heel [m]
+    of the problem's sole, the foot rows' margin and ``F_Z_MIN`` [N].
     """
 
-    def __init__(self, robot: Robot) -> None:
-        self.model, self.data = robot.model, robot.data
-        self.nq, self.nx, self.T = robot.nq, robot.nx, robot.T
-        self.mass, self.mg = robot.total_mass, robot.total_mass * robot.g
-        self.push_torque = robot._push_torque
+    def __init__(self, problem: Problem, foot_margin: float) -> None:
+        robot = problem.robot
+        self.model, self.data, self.nq = robot.model, robot.data, robot.nq
+        self.chain, self.link = robot._chain, robot.push_link
+        self.mass = robot.total_mass
+        self.consts = np.array(
+            [
+                robot.T,
+                robot.total_mass,
+                robot.total_mass * robot.g,
+                robot.foot.ankle_height,
+                problem.toe,
+                problem.heel,
+                foot_margin,
+                F_Z_MIN,
+            ]
+        )
 
     def __call__(
-        self, x: np.ndarray, u: np.ndarray, p: float, r: float
-    ) -> tuple[np.ndarray, float, float]:
-        """(x_next (nx,), f_x, f_z): the next state and the ankle force [N] at (x, u)."""
-        nq, T = self.nq, self.T
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        tau: np.ndarray,
+        p: float,
+        x_next: np.ndarray,
+        f: np.ndarray,
+    ) -> float:
+        """Fill x_next (nx,) and the ankle force f (2,) [N]; return the worst foot row.
+
+        Args:
+            x: (nx,) state. u: (nu,) torque [N m]. tau: (nq,) u plus the push's
+                generalised force [N m]. p: push [N].
+
+        Returns:
+            ``max(c) + margin`` of the foot rows (see :meth:`Problem.foot_values`):
+            positive when they fail at (x, u).
+        """
+        nq = self.nq
         q, v = x[:nq], x[nq:]
-        tau = u + self.push_torque(q, p, r) if p else u
         a = pin.aba(self.model, self.data, q, v, tau)
-        x_next = np.empty(self.nx)
-        x_next[nq:] = v + T * a
-        x_next[:nq] = q + T * x_next[nq:]
         pin.centerOfMass(self.model, self.data, q, v, a)
-        acom = self.data.acom[0]
-        return x_next, self.mass * float(acom[0]) - p, self.mass * float(acom[2]) + self.mg
+        return _advance_kernel(x, a, self.data.acom[0], p, u, self.consts, x_next, f)
+
+    def project(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        tau: np.ndarray,
+        f: np.ndarray,
+        H: np.ndarray,
+        H_inv: np.ndarray,
+        u_max: np.ndarray,
+    ) -> bool:
+        """Move u to the torques nearest it (H metric) meeting the box and the foot rows at x.
+
+        The ankle force (f at u) is affine in u with the slope ``m J_com M^-1``,
+        which depends on the angles alone, so the rows are exact and one small
+        QP (:func:`qp_kernel`) finds the torques. u and tau move by the same step.
+
+        Returns:
+            False, with u and tau left alone, when no torques meet the rows.
+        """
+        q = x[: self.nq]
+        pin.computeMinverse(self.model, self.data, q)
+        jcom = pin.jacobianCenterOfMass(self.model, self.data, q)
+        return _project_kernel(self.data.Minv, jcom, u, tau, f, H, H_inv, u_max, self.consts)
 
 
 class _Ddp:
@@ -227,7 +276,9 @@ class _Ddp:
         self.R2 = 2.0 * cost.T * cost.R
         self.P2 = 2.0 * problem.P
         self.toe, self.heel, self.h = problem.toe, problem.heel, robot.foot.ankle_height
-        self.step = _Step(robot)
+        self.step = _Step(problem, settings.foot_margin)
+        self.push = [(float(p), float(r)) for p, r in problem.push]
+        """The push profile as floats, for the forward pass's loop."""
         # Trajectory and its derivatives.
         self.xs = np.empty((N + 1, nx))
         self.us = np.empty((N, nu))
@@ -321,64 +372,30 @@ class _Ddp:
         exactly affine in u at the rollout's state makes one small QP. After a
         knot where no torque meets them, the rest of the rollout is only clipped.
         """
-        pb = self.pb
-        step = self.step
-        nu = self.nu
+        pb, step = self.pb, self.step
         xs = np.empty_like(self.xs)
         us = np.empty_like(self.us)
         force = np.empty_like(self.force)
-        x = pb.x0
-        xs[0] = x
+        xs[0] = pb.x0
         u_max = pb.u_max
-        u_min = -u_max
         u_ff = self.us + alpha * self.kff
-        push = pb.push.tolist()
-        h, toe, heel = self.h, self.toe, self.heel
-        limit = -self.s.foot_margin
-        knots = zip(range(self.N), u_ff, self.G, self.xs, push, strict=False)
+        G, x_nom, Huu, Huu_inv = self.G, self.xs, self.Huu, self.Huu_inv
+        tau = np.empty(self.pb.robot.nq)
+        chain, link = step.chain, step.link
         project = True
-        u = np.empty(nu)
-        for k, u_k, G_k, x_k, (p, r) in knots:
-            np.dot(G_k, x - x_k, out=u)
-            u += u_k
-            np.maximum(u, u_min, out=u)
-            np.minimum(u, u_max, out=u)
-            x_next, fx, fz = step(x, u, p, r)
-            moment = float(u[0]) - h * fx
-            if project and max(moment - toe * fz, heel * fz - moment, F_Z_MIN - fz) > limit:
-                feasible = self._project(k, x, u, fx, fz)
-                if feasible is None:
+        for k, (p, r) in enumerate(self.push):
+            x, u, f = xs[k], us[k], force[k]
+            _command_kernel(x, u_ff[k], G[k], x_nom[k], u_max, p, r, chain, link, u, tau)
+            if step(x, u, tau, p, xs[k + 1], f) > 0.0 and project:
+                if step.project(x, u, tau, f, Huu[k], Huu_inv[k], u_max):
+                    step(x, u, tau, p, xs[k + 1], f)
+                else:
                     # No torque keeps the foot flat here: this rollout breaks the
                     # rows whatever follows, and the merit's penalty judges it.
                     project = False
-                else:
-                    u[:] = feasible
-                    x_next, fx, fz = step(x, u, p, r)
-            us[k] = u
-            force[k, 0], force[k, 1] = fx, fz
-            x = xs[k + 1] = x_next
         if not np.abs(xs).max() < _DIVERGED:
             return None
         return xs, us, force
-
-    def _project(
-        self, k: int, x: np.ndarray, u: np.ndarray, fx: float, fz: float
-    ) -> np.ndarray | None:
-        """Torques nearest u (Q_uu metric of knot k) meeting the box and the foot rows at x.
-
-        The ankle force (fx, fz) [N] at (x, u) is affine in u with a slope that
-        depends on the angles alone (``Robot.ankle_force_control_jacobian``), so
-        the rows are exact. None when no torques meet them.
-        """
-        nu = self.nu
-        D = self.pb.robot.ankle_force_control_jacobian(x[: self.pb.robot.nq])
-        rows = self.pb.foot_jacobians(np.zeros((2, 0)), D)[1]
-        c = self.foot_rows(u[None], np.array([[fx, fz]]))[0]
-        A = np.vstack((self.box, rows))
-        b = np.concatenate((self.pb.u_max - u, self.pb.u_max + u, -c))
-        worst = np.array([2 * nu + int(np.argmax(c))])  # the likely working set
-        sol = solve_small_qp(self.Huu[k], self.Huu_inv[k], np.zeros(nu), A, b, worst)
-        return None if sol is None else np.clip(u + sol.x, -self.pb.u_max, self.pb.u_max)
 
     @property
     def second_order_fresh(self) -> bool:
@@ -790,6 +807,117 @@ def _backward_kernel(
             if not math.isfinite(Va[i, j]):
                 return 4, 0
     return 0, 0
+
+
+@numba.njit(cache=True)
+def _command_kernel(
+    x: np.ndarray,
+    u_ff: np.ndarray,
+    G: np.ndarray,
+    x_nom: np.ndarray,
+    u_max: np.ndarray,
+    p: float,
+    r: float,
+    chain: np.ndarray,
+    link: int,
+    u: np.ndarray,
+    tau: np.ndarray,
+) -> None:
+    """The forward pass's feedback law: ``u = clip(u_ff + G (x - x_nom))`` (nu,) [N m].
+
+    And ``tau = u + J_c' F`` (nq,), the push's generalised force added (``p`` [N] at
+    ``r`` [m] on link ``link`` of ``chain``, as in :meth:`Robot._push_torque`).
+    """
+    nu, nx = G.shape
+    for i in range(nu):
+        acc = u_ff[i]
+        for j in range(nx):
+            acc += G[i, j] * (x[j] - x_nom[j])
+        u[i] = min(max(acc, -u_max[i]), u_max[i])
+    if p != 0.0:
+        _push_torque_kernel(x[: x.size // 2], p, r, chain, link, tau)
+    else:
+        tau[:] = 0.0
+    for i in range(nu):
+        tau[i] += u[i]
+
+
+@numba.njit(cache=True)
+def _advance_kernel(
+    x: np.ndarray,
+    a: np.ndarray,
+    acom: np.ndarray,
+    p: float,
+    u: np.ndarray,
+    consts: np.ndarray,
+    x_next: np.ndarray,
+    f: np.ndarray,
+) -> float:
+    """:meth:`_Step.__call__` after ABA: eq. (2) into x_next, the ankle force into f.
+
+    ``f = (m a_com,x - p, m a_com,z + m g)`` [N] from the centre of mass's
+    acceleration ``acom`` (3,) [m/s^2]; returns the worst foot row plus its margin.
+    """
+    _euler_state_kernel(x, a, consts[0], x_next)
+    fx = consts[1] * acom[0] - p
+    fz = consts[1] * acom[2] + consts[2]
+    f[0], f[1] = fx, fz
+    moment = u[0] - consts[3] * fx
+    return max(moment - consts[4] * fz, consts[5] * fz - moment, consts[7] - fz) + consts[6]
+
+
+@numba.njit(cache=True)
+def _project_kernel(
+    minv: np.ndarray,
+    jcom: np.ndarray,
+    u: np.ndarray,
+    tau: np.ndarray,
+    f: np.ndarray,
+    H: np.ndarray,
+    H_inv: np.ndarray,
+    u_max: np.ndarray,
+    consts: np.ndarray,
+) -> bool:
+    """:meth:`_Step.project` from ``M^-1`` (upper triangle, Pinocchio's) and ``J_com`` (3, nv).
+
+    The foot rows ``c(u + du) = c + c_u du`` with ``c_u`` from the force's slope
+    ``D = m J_com,xz M^-1`` (2, nu), the box ``|u + du| <= u_max``; the QP
+    ``min du'H du / 2`` over them starts from the worst row as its working set.
+    """
+    nu = u.size
+    h, toe, heel, margin = consts[3], consts[4], consts[5], consts[6]
+    A = np.zeros((2 * nu + 3, nu))
+    b = np.empty(2 * nu + 3)
+    for j in range(nu):
+        A[j, j] = 1.0
+        A[nu + j, j] = -1.0
+        b[j] = u_max[j] - u[j]
+        b[nu + j] = u_max[j] + u[j]
+        dfx, dfz = 0.0, 0.0
+        for i in range(nu):
+            m_ij = minv[min(i, j), max(i, j)]
+            dfx += jcom[0, i] * m_ij
+            dfz += jcom[2, i] * m_ij
+        dfx *= consts[1]
+        dfz *= consts[1]
+        moment = (1.0 if j == 0 else 0.0) - h * dfx
+        A[2 * nu, j] = moment - toe * dfz
+        A[2 * nu + 1, j] = heel * dfz - moment
+        A[2 * nu + 2, j] = -dfz
+    moment = u[0] - h * f[0]
+    c = np.array(
+        [moment - toe * f[1] + margin, heel * f[1] - moment + margin, consts[7] - f[1] + margin]
+    )
+    b[2 * nu :] = -c
+    guess = np.array([2 * nu + int(np.argmax(c))])
+    dx, active, lam = np.empty(nu), np.empty(nu, dtype=np.intp), np.empty(nu)
+    if qp_kernel(H, H_inv, np.zeros(nu), A, b, guess, 1, dx, active, lam) < 0:
+        return False
+    for j in range(nu):
+        step = min(max(u[j] + dx[j], -u_max[j]), u_max[j]) - u[j]
+        u[j] += step
+        tau[j] += step
+    return True
 
 
 def _phr(g: np.ndarray, lam: np.ndarray, mu: float) -> float:
