@@ -56,6 +56,7 @@ import statistics
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 
 from rt_balance.kalman import (
@@ -299,9 +300,8 @@ class Ekf:
         self.T = _covariance(T_paper if T is None else T, self.nz, "T")
         self._T_base = self.T.copy()
         self._T_base[nq:, nq:] += self.settings.force_model_std**2 * np.eye(2)
-        self._component_gate = self.settings.gate == "component"
-        self._c = [0.0, 0.0]
-        self._h = np.zeros(self.nz)
+        self._gate_mode = _GATE_MODES[self.settings.gate]
+        self._c = np.zeros(2)
         self.r_max = float(robot.lengths[robot.push_link])
         s = self.settings
         self.r_prior = 0.5 * self.r_max if s.r_prior is None else float(s.r_prior)
@@ -312,21 +312,25 @@ class Ekf:
         self.P0 = np.diag(
             np.concatenate((np.full(nq, q_std), np.full(nx - nq, v_std), [p_std, r_std])) ** 2
         )
-        self._var_max = (s.variance_limit * np.diag(self.P0)).tolist()
         vmax = s.velocity_factor * robot.v_max
         self._y_lo = np.concatenate((robot.q_lower - s.angle_margin, -vmax, [-s.push_limit, -1.0]))
         self._y_hi = np.concatenate(
             (robot.q_upper + s.angle_margin, vmax, [s.push_limit, 2.0 * self.r_max + 1.0])
         )
-        self._lo, self._hi = self._y_lo.tolist(), self._y_hi.tolist()
+        # Divergence bounds (3, ny): y from below, y from above, the variances from above.
+        self._limits = np.stack((self._y_lo, self._y_hi, s.variance_limit * np.diag(self.P0)))
         self._gate1 = chi2_quantile(s.gate_probability, 1)
-        self._gate_joint = [0.0] + [
-            chi2_quantile(s.gate_probability, m) for m in range(1, self.nz + 1)
-        ]
-        self._all = np.arange(self.nz)
+        self._gate_joint = np.array(
+            [0.0] + [chi2_quantile(s.gate_probability, m) for m in range(1, self.nz + 1)]
+        )
         self._F = np.eye(self.ny)
         self._H = np.zeros((self.nz, self.ny))
         self._H[:nq, :nq] = np.eye(nq)
+        # The robot's outputs, written in place each step: the prediction's x+ and
+        # [fx | fu | fp | fr], the ankle force and [df/dx | df/du | df/dp | df/dr].
+        width = nx + robot.nu + 2
+        self._x_next, self._step_jac = np.empty(nx), np.empty((nx, width))
+        self._force, self._force_jac = np.empty(2), np.empty((2, width))
         self.outliers = 0
         self.resets = 0
         self.reset()
@@ -415,7 +419,7 @@ class Ekf:
                 result = (0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0)
         nis, e, used, gated = result
         self._estimate = self._make_estimate(
-            nis, e, used, int(self.nz - usable.sum()), gated, self._reinit_flag
+            nis, e, used, self.nz - int(np.count_nonzero(usable)), gated, self._reinit_flag
         )
         return self._estimate
 
@@ -425,113 +429,75 @@ class Ekf:
         return self._screen(z)
 
     def _predict(self, u: np.ndarray) -> str | None:
-        """Eqs. (13), (15), (16) and the pseudo-measurement on ``r``; the failure reason or None."""
+        """Eqs. (13), (15), (16) and the pseudo-measurement on ``r``; the failure reason or None.
+
+        In place on the estimate and its covariance (:func:`_predict_kernel`).
+        """
         nx, y = self.nx, self._y
         try:
-            d = self.robot.step_derivatives(y[:nx], u, y[nx], y[nx + 1])
+            self.robot._step_fast(y[:nx], u, y[nx], y[nx + 1], self._x_next, self._step_jac)
         except ValueError as err:
             return f"prediction failed ({err})"
-        F = self._F
-        F[:nx, :nx] = d.fx
-        F[:nx, nx] = d.fp
-        F[:nx, nx + 1] = d.fr
-        y = np.concatenate((d.x_next, y[nx:]))
-        # With the pseudo-measurement r = r_prior, weaker as the push grows.
-        var = self._r_var * (1.0 + (y[nx] / self.settings.r_prior_push) ** 2)
-        self._P = predict_anchored(F, self._P, self.S, y, self.r_prior, var)
-        self._y = y
+        _predict_kernel(
+            self._x_next,
+            self._step_jac,
+            self._F,
+            self._P,
+            self.S,
+            y,
+            self.r_prior,
+            self._r_var,
+            self.settings.r_prior_push,
+        )
         return None
 
     def _update(
         self, u: np.ndarray, z: np.ndarray, usable: np.ndarray, gate: bool = True
     ) -> tuple[str | None, tuple[float, np.ndarray, np.ndarray, int]]:
-        """Eqs. (14), (17)-(20) with dropping, gating, the Joseph form and the checks."""
-        nq, nx, y, P, H = self.nq, self.nx, self._y, self._P, self._H
+        """Eqs. (14), (17)-(20) with dropping, gating, the Joseph form and the checks.
+
+        The algebra and the checks run in :func:`_update_kernel`, in place on the
+        estimate, its covariance and the rejection counts.
+        """
+        nx, y = self.nx, self._y
         p_hat, r_hat = float(y[nx]), min(max(float(y[nx + 1]), 0.0), self.r_max)
         try:
-            a = self.robot.ankle_force_derivatives(y[:nx], u, p_hat, r_hat)
+            self.robot._force_fast(y[:nx], u, p_hat, r_hat, self._force, self._force_jac)
         except ValueError as err:
             return f"measurement model failed ({err})", (0.0, np.zeros(self.nz), usable, 0)
-        H[nq:, :nx] = a.dx
-        H[nq:, nx] = a.dp
-        H[nq:, nx + 1] = a.dr
-        # Linearisation allowance (the second-order EKF's covariance term for
-        # the bilinear push p r): f is affine in p at fixed r, so
-        # c = d2f/dp dr = (df/dr) / p adds c c' (P_pp P_rr + P_pr^2) to T. (Its
-        # mean term c P_pr is left out: without the matching term in the
-        # prediction it biases the estimate.)
-        if abs(p_hat) > 1e-9:
-            self._c = (a.dr / p_hat).tolist()
-        c0, c1 = self._c
-        (p_pp, p_pr), (_, p_rr) = P[nx:, nx:].tolist()
-        beta = p_pp * p_rr + p_pr * p_pr
-        Tm = self._T_base.copy()
-        Tm[nq, nq] += beta * c0 * c0
-        Tm[nq, nq + 1] += beta * c0 * c1
-        Tm[nq + 1, nq] += beta * c0 * c1
-        Tm[nq + 1, nq + 1] += beta * c1 * c1
-        h = self._h
-        h[:nq] = y[:nq]
-        h[nq:] = a.f
-        e = z - h
-        all_usable = bool(usable.all())
-        if not all_usable:
-            e[~usable] = 0.0
-        used = usable
-        gated = 0
-        s = self.settings
-        if gate and self._component_gate:
-            _, Sn = innovation_covariance(P, H, Tm, self._all)
-            bad = e * e > self._gate1 * Sn.diagonal()
-            if not all_usable:
-                bad &= usable
-            if bad.any():
-                used = usable & ~bad
-                gated = int(bad.sum())
-                self._rejected = np.where(bad, self._rejected + 1, 0)
-                self._rejecting = True
-            elif self._rejecting:
-                self._rejected[:] = 0
-                self._rejecting = False
-        idx = self._all if all_usable and not gated else np.flatnonzero(used)
-        nis = 0.0
-        if idx.size:
-            y_new, P_new, nis, _ = joseph_update(y, P, H, Tm, e, idx)
-            if not math.isfinite(nis):
-                return "the innovation covariance is singular", (0.0, e, used, gated)
-            if gate and s.gate == "joint":
-                if nis > self._gate_joint[idx.size]:
-                    self._rejected += 1
-                    gated, nis = idx.size, 0.0
-                    used = np.zeros(self.nz, bool)
-                else:
-                    self._rejected[:] = 0
-            if used.any():
-                y, P = y_new, P_new
-        if not used.any():
-            P = 0.5 * (P + P.T)  # exactly symmetric without an update too
-        if not 0.0 <= float(y[nx + 1]) <= self.r_max:
-            y = y.copy()
-            onto_interval(y, P, 0.0, self.r_max)  # r onto the link; p and x move with it
-        self._y, self._P = y, P
+        e, used = np.empty(self.nz), np.empty(self.nz, dtype=bool)
+        status, nis, gated, self._rejecting = _update_kernel(
+            y,
+            self._P,
+            self._H,
+            self._T_base,
+            self._c,
+            self._force,
+            self._force_jac,
+            z,
+            usable,
+            self._gate_mode if gate else _GATE_OFF,
+            self._gate1,
+            self._gate_joint,
+            self.r_max,
+            self._limits,
+            self.settings.reinit_after,
+            self._rejected,
+            self._rejecting,
+            self._z_good,
+            e,
+            used,
+        )
         result = (nis, e, used, gated)
+        if status == _SINGULAR:
+            return "the innovation covariance is singular", result
         if gated:
             self.outliers += gated
             logger.debug("EKF gated %d measurement component(s), e = %s", gated, e)
-            if self._rejected.max() >= s.reinit_after:
-                return "a measurement component was rejected on consecutive steps", result
-        # NaN fails every comparison; a non-finite off-diagonal of P reaches y
-        # through the gain at once and the diagonal at the next prediction.
-        if not (
-            nis >= 0.0
-            and all(a <= v <= b for a, v, b in zip(self._lo, y.tolist(), self._hi, strict=True))
-            and all(0.0 < v < b for v, b in zip(P.diagonal().tolist(), self._var_max, strict=True))
-        ):
+        if status == _REJECTED:
+            return "a measurement component was rejected on consecutive steps", result
+        if status == _DIVERGED:
             return "the estimate or its covariance diverged", result
-        if all_usable:
-            self._z_good = z
-        elif usable.any():
-            self._z_good = np.where(usable, z, self._z_good)
         return None, result
 
     def _reinitialise(self, u: np.ndarray, z: np.ndarray, usable: np.ndarray, reason: str) -> None:
@@ -633,16 +599,11 @@ class SensorScreen:
         self._z_last = np.full(self.nz, np.nan)
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
-        """(nz,) bool, the usable components of ``z``; tracks the repeats."""
-        usable = np.abs(z) < _ABSURD
-        n = self.stuck_after
-        if n:
-            same = z == self._z_last
-            if self._repeating or same.any():
-                self._repeats = np.where(same, self._repeats + 1, 0)
-                self._repeating = bool(self._repeats.any())
-                usable &= self._repeats < n - 1
-            self._z_last = z
+        """(nz,) bool, the usable components of ``z`` (nz,); tracks the repeats."""
+        usable = np.empty(self.nz, dtype=bool)
+        self._repeating = _screen_kernel(
+            z, self.stuck_after, self._repeats, self._repeating, self._z_last, usable
+        )
         return usable
 
 
@@ -680,3 +641,208 @@ def _covariance(M: np.ndarray, n: int, name: str) -> np.ndarray:
     except np.linalg.LinAlgError:
         raise ValueError(f"{name} must be positive definite.") from None
     return 0.5 * (A + A.T)
+
+
+# ------------------------------------------------------------ compiled kernels
+#
+# One filter step's algebra on 6 x 6 matrices: each NumPy call there costs its
+# call overhead, not its arithmetic, and the step made a few dozen of them.
+
+_GATE_OFF = 0
+_GATE_MODES = {"off": _GATE_OFF, "component": 1, "joint": 2}
+"""The settings' gate as the update kernel's code."""
+
+_SINGULAR, _REJECTED, _DIVERGED = 1, 2, 3
+"""The update kernel's failures (0: none)."""
+
+
+@numba.njit(cache=True)
+def _screen_kernel(
+    z: np.ndarray,
+    stuck_after: int,
+    repeats: np.ndarray,
+    repeating: bool,
+    z_last: np.ndarray,
+    usable: np.ndarray,
+) -> bool:
+    """:class:`SensorScreen`'s test of ``z`` (nz,) into ``usable`` (nz,) bool.
+
+    Tracks in place the consecutive ``repeats`` (nz,) int of each component
+    and the last values ``z_last`` (nz,); ``repeating``: some count is not
+    zero (returned updated).
+    """
+    nz = z.shape[0]
+    same = False
+    for i in range(nz):
+        usable[i] = abs(z[i]) < _ABSURD
+        same = same or z[i] == z_last[i]
+    if stuck_after:
+        if repeating or same:
+            repeating = False
+            for i in range(nz):
+                repeats[i] = repeats[i] + 1 if z[i] == z_last[i] else 0
+                repeating = repeating or repeats[i] != 0
+                usable[i] = usable[i] and repeats[i] < stuck_after - 1
+        z_last[:] = z
+    return repeating
+
+
+@numba.njit(cache=True)
+def _predict_kernel(
+    x_next: np.ndarray,
+    jac: np.ndarray,
+    F: np.ndarray,
+    P: np.ndarray,
+    S: np.ndarray,
+    y: np.ndarray,
+    r_prior: float,
+    r_var: float,
+    r_prior_push: float,
+) -> None:
+    """Eqs. (13), (15), (16) and the pseudo-measurement ``r = r_prior``, in place on y and P.
+
+    ``F`` (ny, ny) of eq. (13) takes the step's Jacobian ``jac`` (nx, nx + nu
+    + 2) ``[fx | fu | fp | fr]`` (its identity rows of p and r stay), ``y``
+    (ny,) the next state ``x_next`` (nx,), ``P`` (ny, ny) becomes ``F P F' +
+    S`` updated by the pseudo-measurement of variance ``r_var (1 + (p /
+    r_prior_push)^2)`` [m^2].
+    """
+    nx = x_next.shape[0]
+    width = jac.shape[1]
+    for i in range(nx):
+        for j in range(nx):
+            F[i, j] = jac[i, j]
+        F[i, nx] = jac[i, width - 2]
+        F[i, nx + 1] = jac[i, width - 1]
+        y[i] = x_next[i]
+    # The pseudo-measurement r = r_prior, weaker as the push grows.
+    var = r_var * (1.0 + (y[nx] / r_prior_push) ** 2)
+    P[:, :] = predict_anchored(F, P, S, y, r_prior, var)
+
+
+@numba.njit(cache=True)
+def _update_kernel(
+    y: np.ndarray,
+    P: np.ndarray,
+    H: np.ndarray,
+    T_base: np.ndarray,
+    c: np.ndarray,
+    f: np.ndarray,
+    force_jac: np.ndarray,
+    z: np.ndarray,
+    usable: np.ndarray,
+    gate_mode: int,
+    gate1: float,
+    gate_joint: np.ndarray,
+    r_max: float,
+    limits: np.ndarray,
+    reinit_after: int,
+    rejected: np.ndarray,
+    rejecting: bool,
+    z_good: np.ndarray,
+    e: np.ndarray,
+    used: np.ndarray,
+) -> tuple[int, float, int, bool]:
+    """Eqs. (14), (17)-(20) with the allowance, the gates, ``r`` onto the link and the checks.
+
+    In place on ``y`` (ny,) and ``P`` (ny, ny) when the update succeeds (left
+    as they are when the innovation covariance is singular). ``H`` (nz, ny)
+    takes the force rows of ``force_jac`` (2, nx + nu + 2) ``[df/dx | df/du
+    | df/dp | df/dr]`` at the force ``f`` (2,) [N]. ``T`` is ``T_base`` (nz,
+    nz) plus the bilinear ``p r`` term ``c c' (P_pp P_rr + P_pr^2)`` with ``c
+    = (df/dr) / p`` (2,), kept in place from the last push off zero. The
+    innovation ``e = z - h`` goes to ``e`` (nz,), 0 where not ``usable``
+    (nz,) bool; the components used to ``used`` (nz,) bool. ``gate_mode``: 0
+    off, 1 each component against ``gate1``, 2 the NIS against
+    ``gate_joint[m]`` (nz + 1,). ``rejected`` (nz,) int counts each
+    component's consecutive rejections in place, ``rejecting`` says one is
+    not zero. ``limits`` (3, ny): the bounds of y from below and above, the
+    variances' from above. ``z_good`` (nz,) takes the usable components of
+    ``z`` after a success.
+
+    Returns:
+        ``(status, nis, gated, rejecting)``: status 0, or ``_SINGULAR``,
+        ``_REJECTED`` (a component rejected ``reinit_after`` consecutive
+        steps), ``_DIVERGED``; the NIS (0 without an update); the number of
+        components gated; ``rejecting`` updated.
+    """
+    nz, ny = H.shape
+    nx, nq = ny - 2, nz - 2
+    width = force_jac.shape[1]
+    p_hat = y[nx]
+    for row in range(2):
+        for j in range(nx):
+            H[nq + row, j] = force_jac[row, j]
+        H[nq + row, nx] = force_jac[row, width - 2]
+        H[nq + row, nx + 1] = force_jac[row, width - 1]
+    # Linearisation allowance (the second-order EKF's covariance term for the
+    # bilinear push p r): f is affine in p at fixed r, so c = d2f/dp dr =
+    # (df/dr) / p adds c c' (P_pp P_rr + P_pr^2) to T. (Its mean term c P_pr is
+    # left out: without the matching term in the prediction it biases the
+    # estimate.)
+    if abs(p_hat) > 1e-9:
+        c[0] = force_jac[0, width - 1] / p_hat
+        c[1] = force_jac[1, width - 1] / p_hat
+    c0, c1 = c[0], c[1]
+    beta = P[nx, nx] * P[nx + 1, nx + 1] + P[nx, nx + 1] * P[nx, nx + 1]
+    Tm = T_base.copy()
+    Tm[nq, nq] += beta * c0 * c0
+    Tm[nq, nq + 1] += beta * c0 * c1
+    Tm[nq + 1, nq] += beta * c0 * c1
+    Tm[nq + 1, nq + 1] += beta * c1 * c1
+    all_usable = True
+    for i in range(nz):
+        e[i] = z[i] - (y[i] if i < nq else f[i - nq])
+        if not usable[i]:
+            e[i] = 0.0
+            all_usable = False
+        used[i] = usable[i]
+    gated = 0
+    if gate_mode == 1:
+        _, Sn = innovation_covariance(P, H, Tm, np.arange(nz))
+        bad = np.empty(nz, dtype=np.bool_)
+        for i in range(nz):
+            bad[i] = e[i] * e[i] > gate1 * Sn[i, i] and usable[i]
+            gated += bad[i]
+        if gated:
+            for i in range(nz):
+                used[i] = usable[i] and not bad[i]
+                rejected[i] = rejected[i] + 1 if bad[i] else 0
+            rejecting = True
+        elif rejecting:
+            rejected[:] = 0
+            rejecting = False
+    idx = np.arange(nz) if all_usable and not gated else np.flatnonzero(used)
+    nis = 0.0
+    updated = False
+    if idx.size:
+        y_new, P_new, nis, _ = joseph_update(y, P, H, Tm, e, idx)
+        if not math.isfinite(nis):
+            return _SINGULAR, 0.0, gated, rejecting
+        if gate_mode == 2 and nis > gate_joint[idx.size]:
+            rejected += 1
+            gated, nis = idx.size, 0.0
+            used[:] = False
+        else:
+            if gate_mode == 2:
+                rejected[:] = 0
+            y[:] = y_new
+            P[:, :] = P_new
+            updated = True
+    if not updated:
+        P[:, :] = 0.5 * (P + P.T)  # exactly symmetric without an update too
+    if not 0.0 <= y[nx + 1] <= r_max:
+        onto_interval(y, P, 0.0, r_max)  # r onto the link; p and x move with it
+    if gated and rejected.max() >= reinit_after:
+        return _REJECTED, nis, gated, rejecting
+    # NaN fails every comparison; a non-finite off-diagonal of P reaches y
+    # through the gain at once and the diagonal at the next prediction.
+    sane = nis >= 0.0
+    for a in range(ny):
+        sane = sane and limits[0, a] <= y[a] <= limits[1, a] and 0.0 < P[a, a] < limits[2, a]
+    if not sane:
+        return _DIVERGED, nis, gated, rejecting
+    for i in range(nz):
+        if usable[i]:
+            z_good[i] = z[i]
+    return 0, nis, gated, rejecting

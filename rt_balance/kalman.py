@@ -56,12 +56,23 @@ def innovation_covariance(
     P: np.ndarray, H: np.ndarray, T: np.ndarray, idx: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """``P H_u'`` (ny, m) and ``H_u P H_u' + T_uu`` (m, m), ``H_u`` the rows ``idx`` of H."""
-    Hu = H[idx]
-    PHt = P @ Hu.T
-    Sn = Hu @ PHt
-    for k in range(idx.size):
-        for col in range(idx.size):
-            Sn[k, col] += T[idx[k], idx[col]]
+    ny, m = P.shape[0], idx.size
+    PHt = np.empty((ny, m))
+    for a in range(ny):
+        for k in range(m):
+            row = idx[k]
+            acc = 0.0
+            for b in range(ny):
+                acc += P[a, b] * H[row, b]
+            PHt[a, k] = acc
+    Sn = np.empty((m, m))
+    for k in range(m):
+        row = idx[k]
+        for col in range(m):
+            acc = 0.0
+            for a in range(ny):
+                acc += H[row, a] * PHt[a, col]
+            Sn[k, col] = acc + T[row, idx[col]]
     return PHt, Sn
 
 
@@ -87,16 +98,19 @@ def cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
 @numba.njit(cache=True)
 def cho_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A^-1 B`` (m, c) from the Cholesky factor ``L`` of ``A`` (m, m)."""
-    m = L.shape[0]
+    m, n = B.shape
     W = B.copy()
-    for k in range(m):
-        for t in range(k):
-            W[k] -= L[k, t] * W[t]
-        W[k] /= L[k, k]
-    for k in range(m - 1, -1, -1):
-        for t in range(k + 1, m):
-            W[k] -= L[t, k] * W[t]
-        W[k] /= L[k, k]
+    for col in range(n):
+        for k in range(m):
+            acc = W[k, col]
+            for t in range(k):
+                acc -= L[k, t] * W[t, col]
+            W[k, col] = acc / L[k, k]
+        for k in range(m - 1, -1, -1):
+            acc = W[k, col]
+            for t in range(k + 1, m):
+                acc -= L[t, k] * W[t, col]
+            W[k, col] = acc / L[k, k]
     return W
 
 
@@ -111,18 +125,60 @@ def joseph_update(
     exactly symmetric. The NIS is ``e_u' S^-1 e_u``. ``y`` and ``P`` are left
     as they are; the NIS is ``nan`` when ``S`` is not positive definite.
     """
-    ny = y.shape[0]
+    ny, m = y.shape[0], idx.size
     PHt, Sn = innovation_covariance(P, H, T, idx)
     L, ok = cholesky(Sn)
     if not ok:
         return y.copy(), P.copy(), math.nan, math.nan
-    eu = e[idx].reshape(-1, 1)
+    eu = np.empty((m, 1))
+    for k in range(m):
+        eu[k, 0] = e[idx[k]]
     w = cho_solve(L, eu)
-    K = cho_solve(L, PHt.T.copy()).T
-    A = np.eye(ny) - K @ H[idx]
-    Pn = A @ P @ A.T + K @ T[idx][:, idx] @ K.T
-    Pn = 0.5 * (Pn + Pn.T)
-    return y + (PHt @ w)[:, 0], Pn, np.sum(eu * w), 2.0 * np.sum(np.log(np.diag(L)))
+    Kt = cho_solve(L, PHt.T.copy())  # K' (m, ny)
+    nis, logdet = 0.0, 0.0
+    for k in range(m):
+        nis += eu[k, 0] * w[k, 0]
+        logdet += math.log(L[k, k])
+    y_new = np.empty(ny)
+    for a in range(ny):
+        acc = 0.0
+        for k in range(m):
+            acc += PHt[a, k] * w[k, 0]
+        y_new[a] = y[a] + acc
+    A = np.empty((ny, ny))  # I - K H_u
+    for a in range(ny):
+        for b in range(ny):
+            acc = 0.0
+            for k in range(m):
+                acc += Kt[k, a] * H[idx[k], b]
+            A[a, b] = (1.0 if a == b else 0.0) - acc
+    AP = np.empty((ny, ny))
+    for a in range(ny):
+        for b in range(ny):
+            acc = 0.0
+            for t in range(ny):
+                acc += A[a, t] * P[t, b]
+            AP[a, b] = acc
+    KT = np.empty((ny, m))  # K T_uu
+    for a in range(ny):
+        for k in range(m):
+            acc = 0.0
+            for t in range(m):
+                acc += Kt[t, a] * T[idx[t], idx[k]]
+            KT[a, k] = acc
+    Pn = np.empty((ny, ny))
+    for a in range(ny):
+        for b in range(ny):
+            acc, noise = 0.0, 0.0
+            for t in range(ny):
+                acc += AP[a, t] * A[b, t]
+            for k in range(m):
+                noise += KT[a, k] * Kt[k, b]
+            Pn[a, b] = acc + noise
+    for a in range(ny):
+        for b in range(a):
+            Pn[a, b] = Pn[b, a] = 0.5 * (Pn[a, b] + Pn[b, a])
+    return y_new, Pn, nis, 2.0 * logdet
 
 
 @numba.njit(cache=True)

@@ -228,6 +228,16 @@ class Robot:
         self._base = self.model.jointPlacements[1].translation[::2].tolist()
         # The kernels' chain: the first joint's (x, z) [m], then every link's length [m].
         self._chain = np.concatenate((self._base, self.lengths)).astype(float)
+        # Scratch of the filters' fast paths (:meth:`_step_fast`, :meth:`_force_fast`),
+        # and Pinocchio's outputs as views into ``data`` (each call overwrites them).
+        n, width = self.nq, self.nx + self.nu + 2
+        self._scratch_q, self._scratch_v, self._scratch_tau = np.empty(n), np.empty(n), np.empty(n)
+        self._scratch_w = np.empty((n, n + 2))
+        self._scratch_jac_a = np.empty((n, width))
+        self._ddq = self.data.ddq
+        self._dhg_linear = self.data.dhg.linear
+        self._r_limit = float(self.lengths[self.push_link]) + 1e-12
+        self._weight = self.total_mass * self.g
 
     # ------------------------------------------------------------------ building
 
@@ -527,6 +537,73 @@ class Robot:
             rates[i + 1, :nq] = s[nq:]
             rates[i + 1, nq:] = pin.aba(model, data, s[:nq], s[nq:], tau)
         _rk4_sum_kernel(x, rates, h, x_next)
+
+    def _step_fast(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        p: float,
+        r: float,
+        x_next: np.ndarray,
+        jac: np.ndarray,
+    ) -> None:
+        """:meth:`step_derivatives` into preallocated arrays, for a filter's prediction.
+
+        The same arithmetic, without the record or any allocation: eq. (2) into
+        ``x_next`` (nx,), its Jacobian ``[fx | fu | fp | fr]`` into ``jac``
+        (nx, nx + nu + 2). ``x`` (nx,) and ``u`` (nu,) must have their shapes.
+
+        Raises:
+            ValueError: As :meth:`step_derivatives`, for a non-finite value or a
+                push off the link.
+        """
+        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
+        if not _torque_terms_kernel(
+            x, u, p, r, self._chain, self.push_link, self._r_limit, q, v, tau, w
+        ):
+            self._check_state(x, u, p, r)
+        a_q, a_v, minv = pin.computeABADerivatives(self.model, self.data, q, v, tau)
+        _euler_step_kernel(
+            x, self._ddq, a_q, a_v, minv, w, self.T, self._scratch_jac_a, x_next, jac
+        )
+
+    def _force_fast(
+        self, x: np.ndarray, u: np.ndarray, p: float, r: float, f: np.ndarray, jac: np.ndarray
+    ) -> None:
+        """:meth:`ankle_force_derivatives` into preallocated arrays, for a filter's update.
+
+        The same arithmetic, without the record or any allocation: the force
+        into ``f`` (2,) [N], its Jacobian ``[df/dx | df/du | df/dp | df/dr]``
+        into ``jac`` (2, nx + nu + 2). ``x`` (nx,) and ``u`` (nu,) must have
+        their shapes.
+
+        Raises:
+            ValueError: As :meth:`ankle_force_derivatives`, for a non-finite
+                value or a push off the link.
+        """
+        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
+        if not _torque_terms_kernel(
+            x, u, p, r, self._chain, self.push_link, self._r_limit, q, v, tau, w
+        ):
+            self._check_state(x, u, p, r)
+        model, data = self.model, self.data
+        a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
+        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, self._ddq)
+        _accel_force_kernel(
+            a_q,
+            a_v,
+            minv,
+            w,
+            h_q,
+            h_v,
+            h_a,
+            self._dhg_linear,
+            p,
+            self._weight,
+            self._scratch_jac_a,
+            f,
+            jac,
+        )
 
     def predict_derivatives_many(
         self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray, rk4: bool = True
@@ -1051,6 +1128,69 @@ def _euler_jacobian_kernel(jac_a: np.ndarray, h: float, jac: np.ndarray) -> None
 
 
 @numba.njit(cache=True)
+def _torque_terms_kernel(
+    x: np.ndarray,
+    u: np.ndarray,
+    p: float,
+    r: float,
+    chain: np.ndarray,
+    k: int,
+    r_limit: float,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+    w: np.ndarray,
+) -> bool:
+    """Split ``x`` (nx,) into ``q``, ``v`` (nq,); ``tau = u + J_c^T F`` and ``w`` (nq, nq + 2).
+
+    ``w`` as :meth:`Robot._push_terms`. Returns the checks of
+    :meth:`Robot._check_state` on the values (the sums of x and u finite, p
+    and r finite, ``0 <= r <= r_limit``); the outputs are filled either way.
+    """
+    n = u.shape[0]
+    sum_x, sum_u = 0.0, 0.0
+    for i in range(x.shape[0]):
+        sum_x += x[i]
+    for i in range(n):
+        sum_u += u[i]
+    _push_kernel(x[:n], p, r, chain, k, tau, w)
+    for i in range(n):
+        q[i] = x[i]
+        v[i] = x[n + i]
+        tau[i] += u[i]
+    return (
+        math.isfinite(sum_x + sum_u)
+        and math.isfinite(p)
+        and math.isfinite(r)
+        and 0.0 <= r <= r_limit
+    )
+
+
+@numba.njit(cache=True)
+def _euler_step_kernel(
+    x: np.ndarray,
+    a: np.ndarray,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
+    w: np.ndarray,
+    h: float,
+    jac_a: np.ndarray,
+    x_next: np.ndarray,
+    jac: np.ndarray,
+) -> None:
+    """Eq. (2) into ``x_next`` (nx,) and its Jacobian into ``jac`` (nx, nx + nu + 2).
+
+    The accelerations' Jacobian (into ``jac_a`` (nv, nx + nu + 2), see
+    :func:`_accel_jacobian_kernel`) from ABA's ``a`` (nv,) and derivatives,
+    then :func:`_euler_jacobian_kernel` and :func:`_euler_state_kernel`.
+    """
+    _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
+    _euler_jacobian_kernel(jac_a, h, jac)
+    _euler_state_kernel(x, a, h, x_next)
+
+
+@numba.njit(cache=True)
 def _rk4_stage_kernel(
     x: np.ndarray,
     rate: np.ndarray,
@@ -1112,3 +1252,28 @@ def _force_kernel(
     jac[0, width - 2] -= 1.0
     f[0] = hdot[0] - p
     f[1] = hdot[2] + weight
+
+
+@numba.njit(cache=True)
+def _accel_force_kernel(
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
+    w: np.ndarray,
+    h_q: np.ndarray,
+    h_v: np.ndarray,
+    h_a: np.ndarray,
+    hdot: np.ndarray,
+    p: float,
+    weight: float,
+    jac_a: np.ndarray,
+    f: np.ndarray,
+    jac: np.ndarray,
+) -> None:
+    """The ankle force ``f`` (2,) [N] and its Jacobian ``jac`` (2, nx + nu + 2) from ABA's.
+
+    :func:`_accel_jacobian_kernel` into ``jac_a`` (nv, nx + nu + 2), then
+    :func:`_force_kernel`; ``weight`` is ``m g`` [N].
+    """
+    _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
+    _force_kernel(h_q, h_v, h_a, jac_a, hdot, p, weight, f, jac)

@@ -418,7 +418,7 @@ def test_garbage_measurements_never_escape():
 
 
 def test_step_time_guard(yardstick):
-    """Guard only: 20 reference workloads (tests/conftest.py), 3x the 6.7 measured.
+    """Guard only: 6 reference workloads (tests/conftest.py), 3x the 2.1 measured.
 
     The figure in seconds is benchmarks/bench_estimator.py's.
     """
@@ -434,7 +434,7 @@ def test_step_time_guard(yardstick):
         yardstick.tick()
     assert est.resets == 0 and est.used.all()
     ratio = np.median(times) / yardstick.unit
-    assert ratio < 20.0, f"{ratio:.1f} reference workloads"
+    assert ratio < 6.0, f"{ratio:.1f} reference workloads"
 
 
 # ------------------------------------------- the multiple-model estimator

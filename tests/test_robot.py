@@ -332,3 +332,35 @@ def test_prediction_follows_the_continuous_dynamics(robot):
             np.testing.assert_array_equal(a, b)
     assert max(err_rk4) < 1e-5
     assert max(err_rk4) < 1e-3 * max(err_euler)
+
+
+@pytest.mark.parametrize("name", ["two_link", "three_link_human"])
+def test_filter_fast_paths_are_the_public_methods(name):
+    """The filters' allocation-free _step_fast and _force_fast equal the public methods bitwise.
+
+    Including the errors: a non-finite value or a push off the link raises the same ValueError.
+    """
+    robot = rb.Robot.from_urdf(bundled_urdf(name))
+    nx, nu = robot.nx, robot.nu
+    x_next, step_jac = np.empty(nx), np.empty((nx, nx + nu + 2))
+    f, force_jac = np.empty(2), np.empty((2, nx + nu + 2))
+    for x, u, p, r in random_points(robot, np.random.default_rng(5), 200):
+        r = min(r, float(robot.lengths[robot.push_link]))
+        d = robot.step_derivatives(x, u, p, r)
+        robot._step_fast(x, u, p, r, x_next, step_jac)
+        np.testing.assert_array_equal(x_next, d.x_next)
+        np.testing.assert_array_equal(step_jac, np.column_stack((d.fx, d.fu, d.fp, d.fr)))
+        a = robot.ankle_force_derivatives(x, u, p, r)
+        robot._force_fast(x, u, p, r, f, force_jac)
+        np.testing.assert_array_equal(f, a.f)
+        np.testing.assert_array_equal(force_jac, np.column_stack((a.dx, a.du, a.dp, a.dr)))
+    x, u = np.zeros(nx), np.zeros(nu)
+    for fast in ((robot._step_fast, x_next, step_jac), (robot._force_fast, f, force_jac)):
+        with pytest.raises(ValueError, match="not finite"):
+            fast[0](np.full(nx, math.nan), u, 0.0, 0.1, *fast[1:])
+        with pytest.raises(ValueError, match="not finite"):
+            fast[0](x, u, math.inf, 0.1, *fast[1:])
+        with pytest.raises(ValueError, match="off the"):
+            fast[0](x, u, 10.0, 5.0, *fast[1:])
+        with pytest.raises(ValueError, match="off the"):
+            fast[0](x, u, 10.0, -0.1, *fast[1:])
