@@ -220,14 +220,29 @@ class PushImm:
         np.fill_diagonal(self._pi, 1.0 - s.switch if n > 1 else 1.0)
         self._onset = chi2_quantile(s.onset_probability, self.nz)
         self._gate1 = chi2_quantile(s.gate_probability, 1)
+        self._onset_var = s.onset_std**2
         self._F = np.repeat(np.eye(nm)[None], n, axis=0)
         self._Hs = np.zeros((n, self.nz, nm))
         self._Hs[:, :nq, :nq] = np.eye(nq)
-        self._es = np.zeros((n, self.nz))
         vmax = 5.0 * robot.v_max
-        self._lo = np.concatenate((robot.q_lower - 1.0, -vmax, [-s.push_limit, 0.0]))
-        self._hi = np.concatenate((robot.q_upper + 1.0, vmax, [s.push_limit, self.r_max]))
-        self._var_max = 1e4 * np.diag(self.P0)
+        # Divergence bounds (3, ny): y from below, y from above, the variances from above.
+        self._limits = np.stack(
+            (
+                np.concatenate((robot.q_lower - 1.0, -vmax, [-s.push_limit, 0.0])),
+                np.concatenate((robot.q_upper + 1.0, vmax, [s.push_limit, self.r_max])),
+                1e4 * np.diag(self.P0),
+            )
+        )
+        # Per step, written in place: the mixed modes (swapped with the modes at
+        # the end of a step), the pushes and clamped locations the robot is
+        # called at, its outputs (x+ and [fx | fu | fp | fr]; the ankle force and
+        # its Jacobian), the mixing's predicted mode probabilities c.
+        width = nx + robot.nu + 2
+        self._ys_next, self._Ps_next = np.empty((n, nm)), np.empty((n, nm, nm))
+        self._p, self._r = np.empty(n), np.empty(n)
+        self._x_next, self._step_jac = np.empty((n, nx)), np.empty((n, nx, width))
+        self._force, self._force_jac = np.empty((n, 2)), np.empty((n, 2, width))
+        self._c = np.empty(n)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -281,95 +296,97 @@ class PushImm:
         """
         u, z = step_arguments(u_prev, z, self.robot.nu, self.nz)
         usable = self._screen(z)
-        zc = np.where(usable, z, 0.0)
         try:
-            result = self._filter(u, zc, usable)
+            result, reason = self._filter(u, z, usable)
         except (ValueError, np.linalg.LinAlgError) as err:
             result = None
             reason = f"the model or the update failed ({err})"
-        else:
-            reason = self._diverged(result)
         reinit = reason is not None
         if reinit:
             self._reinitialise(z, usable, reason or "")
             result = (0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0)
         nis, e, used, gated = result
-        self._estimate = self._output(nis, e, used, int(self.nz - usable.sum()), gated, reinit)
+        dropped = self.nz - int(np.count_nonzero(usable))
+        self._estimate = self._output(nis, e, used, dropped, gated, reinit)
         return self._estimate
 
     def _filter(
         self, u: np.ndarray, z: np.ndarray, usable: np.ndarray
-    ) -> tuple[float, np.ndarray, np.ndarray, int]:
-        """Mix, predict, test for an onset, gate and update every mode.
+    ) -> tuple[tuple[float, np.ndarray, np.ndarray, int], str | None]:
+        """Mix, predict, test for an onset, gate and update every mode; check for divergence.
 
-        The robot is called once for the bank (:meth:`Robot.predict_derivatives_many`,
-        :meth:`Robot.ankle_force_derivatives_many`); the covariance algebra runs in
-        the compiled kernels below, on (modes, ny, ny) stacks.
+        The robot is called once for the bank (:meth:`Robot._predict_many_fast`,
+        :meth:`Robot._force_many_fast`); the algebra runs in the compiled kernels
+        below, on (modes, ny, ny) stacks. Returns ``(nis, e, used, gated)`` and
+        the divergence found (None: none).
         """
-        robot, nq, nx, r_max = self.robot, self.nq, self.nx, self.r_max
-        n = len(self.locations)
-        ys, Ps, c = np.empty_like(self._ys), np.empty_like(self._Ps), np.empty(n)
-        _mix_kernel(self._pi, self._mu, self._ys, self._Ps, c, ys, Ps)
+        robot, nx, s = self.robot, self.nx, self.settings
+        ys, Ps, c, p, r = self._ys_next, self._Ps_next, self._c, self._p, self._r
+        _mix_kernel(self._pi, self._mu, self._ys, self._Ps, self.r_max, c, ys, Ps, p, r)
         # Prediction (eqs. 13, 15, 16).
-        F, nu = self._F, robot.nu
-        x_next, jac = robot.predict_derivatives_many(
-            ys[:, :nx], u, ys[:, nx], np.clip(ys[:, -1], 0.0, r_max), self.settings.rk4
-        )
-        F[:, :nx, :nx] = jac[:, :, :nx]
-        F[:, :nx, nx:] = jac[:, :, nx + nu :]
-        ys[:, :nx] = x_next
+        robot._predict_many_fast(ys[:, :nx], u, p, r, s.rk4, self._x_next, self._step_jac)
         # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
-        _propagate_kernel(F, self.S, self.locations, self._anchor_var, ys, Ps)
-        H, e = self._Hs, self._es
-        f, jac = robot.ankle_force_derivatives_many(
-            ys[:, :nx], u, ys[:, nx], np.clip(ys[:, -1], 0.0, r_max)
+        _propagate_kernel(
+            self._x_next,
+            self._step_jac,
+            self._F,
+            self.S,
+            self.locations,
+            self._anchor_var,
+            self.r_max,
+            ys,
+            Ps,
+            p,
+            r,
         )
-        H[:, nq:, :nx] = jac[:, :, :nx]
-        H[:, nq:, nx:] = jac[:, :, nx + nu :]
-        e[:, nq:] = z[nq:] - f
-        e[:, :nq] = z[:nq] - ys[:, :nq]
-        e[:, ~usable] = 0.0
-        idx = np.flatnonzero(usable)
-        best = _nis_kernel(Ps, H, self.T, e, idx) if idx.size else 0.0
-        gated_mask = np.zeros(self.nz, dtype=bool)
-        _gate_kernel(c, Ps, H, self.T, e, idx, self._gate1, gated_mask)
-        if best > self._onset or gated_mask.any():
-            # An onset: the push jumped. Open its variance in every mode. (A gate
-            # alone rejected the ankle force of a push that grew past what an
-            # over-confident mode expected, and the push was never found: the
-            # 50 N head push held at 42 N with the force gated.)
+        robot._force_many_fast(ys[:, :nx], u, p, r, self._force, self._force_jac)
+        e, used, mu = (
+            np.empty(self.nz),
+            np.empty(self.nz, dtype=bool),
+            np.empty(len(self.locations)),
+        )
+        status, nis, gated, best, first_gated = _update_all_kernel(
+            self._force,
+            self._force_jac,
+            z,
+            usable,
+            self._Hs,
+            self.T,
+            c,
+            self._gate1,
+            self._onset,
+            self._onset_var,
+            self.r_max,
+            s.mode_floor,
+            s.reinit_after,
+            self._limits,
+            ys,
+            Ps,
+            self._rejected,
+            self._q_good,
+            mu,
+            e,
+            used,
+        )
+        if best > self._onset or first_gated:
+            # An onset: the push jumped, and the kernel opened its variance in
+            # every mode. (A gate alone rejected the ankle force of a push that
+            # grew past what an over-confident mode expected, and the push was
+            # never found: the 50 N head push held at 42 N with the force gated.)
             self.onsets += 1
-            logger.debug("push onset: best mode NIS %.1f, %d gated", best, gated_mask.sum())
-            Ps[:, nx, nx] += self.settings.onset_std**2
-            gated_mask[:] = False
-            _gate_kernel(c, Ps, H, self.T, e, idx, self._gate1, gated_mask)
-        used = usable & ~gated_mask
-        self._rejected = np.where(gated_mask, self._rejected + 1, 0)
-        gated = int(gated_mask.sum())
+            logger.debug("push onset: best mode NIS %.1f, %d gated", best, first_gated)
         self.outliers += gated
-        mu = np.empty(n)
-        nis_out = _update_kernel(
-            ys, Ps, H, self.T, e, np.flatnonzero(used), c, r_max, self.settings.mode_floor, mu
-        )
-        if not math.isfinite(nis_out):
+        if status == _SINGULAR:
             raise np.linalg.LinAlgError("an innovation covariance is not positive definite")
-        self._mu, self._ys, self._Ps = mu, ys, Ps
-        if used[:nq].all():
-            self._q_good = z[:nq].copy()
-        return nis_out, mu @ e, used, gated
-
-    def _diverged(self, result: tuple[float, np.ndarray, np.ndarray, int]) -> str | None:
-        if self._rejected.max() >= self.settings.reinit_after:
-            return "a measurement component was rejected on consecutive steps"
-        ys, Ps = self._ys, self._Ps
-        var = np.diagonal(Ps, axis1=1, axis2=2)
-        if not (
-            math.isfinite(result[0])
-            and np.all((ys >= self._lo) & (ys <= self._hi))
-            and np.all((var > 0.0) & (var < self._var_max))
-        ):
-            return "the estimate or its covariance diverged"
-        return None
+        self._mu = mu
+        self._ys, self._ys_next = ys, self._ys
+        self._Ps, self._Ps_next = Ps, self._Ps
+        reason = None
+        if status == _REJECTED:
+            reason = "a measurement component was rejected on consecutive steps"
+        elif status == _DIVERGED:
+            reason = "the estimate or its covariance diverged"
+        return (nis, e, used, gated), reason
 
     def _reinitialise(self, z: np.ndarray, usable: np.ndarray, reason: str) -> None:
         """Every mode back to the latest good angles, zero velocity and push, ``P0``."""
@@ -388,24 +405,24 @@ class PushImm:
     def _output(
         self, nis: float, e: np.ndarray, used: np.ndarray, dropped: int, gated: int, reinit: bool
     ) -> Estimate:
-        nx, mu = self.nx, self._mu
-        y = mu @ self._ys
-        dy = self._ys - y
-        var = mu @ (np.diagonal(self._Ps, axis1=1, axis2=2) + dy * dy)
+        """The :class:`Estimate` of the mixture; ``e`` (nz,) finite and ``used`` (nz,) fresh."""
+        y, var = np.empty(self.ny), np.empty(self.ny)
+        _combine_kernel(self._mu, self._ys, self._Ps, y, var)
+        nx = self.nx
         return Estimate(
-            x=y[:nx].copy(),
-            p=float(y[nx]),
-            r=min(max(float(y[nx + 1]), 0.0), self.r_max),
-            y=y,
-            P_diag=var,
-            nis=nis,
-            innovation=np.where(np.isfinite(e), e, 0.0),
-            used=used.copy(),
-            dropped=dropped,
-            gated=gated,
-            outliers=self.outliers,
-            reinitialised=reinit,
-            resets=self.resets,
+            y[:nx].copy(),
+            float(y[nx]),
+            min(max(float(y[nx + 1]), 0.0), self.r_max),
+            y,
+            var,
+            nis,
+            e,
+            used,
+            dropped,
+            gated,
+            self.outliers,
+            reinit,
+            self.resets,
         )
 
 
@@ -417,20 +434,29 @@ class PushImm:
 # module docstring.
 
 
+_SINGULAR, _REJECTED, _DIVERGED = 1, 2, 3
+"""The bank update kernel's outcomes (0: a good update)."""
+
+
 @numba.njit(cache=True)
 def _mix_kernel(
     pi: np.ndarray,
     mu: np.ndarray,
     ys: np.ndarray,
     Ps: np.ndarray,
+    r_max: float,
     c: np.ndarray,
     ys0: np.ndarray,
     Ps0: np.ndarray,
+    p: np.ndarray,
+    r: np.ndarray,
 ) -> None:
     """IMM mixing into ``c`` (n,), ``ys0`` (n, ny), ``Ps0`` (n, ny, ny).
 
     ``c_j = sum_i pi_ij mu_i``, ``mu_i|j = pi_ij mu_i / c_j``, ``y_0j = sum_i
     mu_i|j y_i``, ``P_0j = sum_i mu_i|j (P_i + (y_i - y_0j)(y_i - y_0j)')``.
+    The mixed modes' pushes go to ``p`` (n,) [N], their locations clamped
+    onto ``[0, r_max]`` to ``r`` (n,) [m] (as np.clip: NaN stays).
     """
     n, ny = ys.shape
     for j in range(n):
@@ -451,20 +477,51 @@ def _mix_kernel(
                 da = ys[i, a] - ys0[j, a]
                 for b in range(ny):
                     Ps0[j, a, b] += w * (Ps[i, a, b] + da * (ys[i, b] - ys0[j, b]))
+    _push_arguments(ys0, r_max, p, r)
+
+
+@numba.njit(cache=True)
+def _push_arguments(ys: np.ndarray, r_max: float, p: np.ndarray, r: np.ndarray) -> None:
+    """The modes' pushes ``p`` (n,) [N] and locations ``r`` (n,) [m] clamped onto ``[0, r_max]``."""
+    last = ys.shape[1] - 1
+    for j in range(ys.shape[0]):
+        p[j] = ys[j, last - 1]
+        value = ys[j, last]
+        r[j] = 0.0 if value < 0.0 else (r_max if value > r_max else value)
 
 
 @numba.njit(cache=True)
 def _propagate_kernel(
+    x_next: np.ndarray,
+    jac: np.ndarray,
     F: np.ndarray,
     S: np.ndarray,
     locations: np.ndarray,
     anchor_var: float,
+    r_max: float,
     ys: np.ndarray,
     Ps: np.ndarray,
+    p: np.ndarray,
+    r: np.ndarray,
 ) -> None:
-    """``P <- F P F' + S`` (eq. 16) per mode, then the anchor ``r = r_j``, in place."""
-    for j in range(ys.shape[0]):
+    """Per mode ``y <- (x+, p, r)``, ``P <- F P F' + S`` (eq. 16), then the anchor ``r = r_j``.
+
+    In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny), from the robot's
+    ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2) ``[fx | fu | fp |
+    fr]``, which fill ``F`` (n, ny, ny) of eq. (13). The anchored modes'
+    pushes and clamped locations go to ``p``, ``r`` (n,) as in :func:`_mix_kernel`.
+    """
+    n, nx = x_next.shape
+    width = jac.shape[2]
+    for j in range(n):
+        for a in range(nx):
+            for b in range(nx):
+                F[j, a, b] = jac[j, a, b]
+            F[j, a, nx] = jac[j, a, width - 2]
+            F[j, a, nx + 1] = jac[j, a, width - 1]
+            ys[j, a] = x_next[j, a]
         Ps[j] = predict_anchored(F[j], Ps[j], S, ys[j], locations[j], anchor_var)
+    _push_arguments(ys, r_max, p, r)
 
 
 @numba.njit(cache=True)
@@ -560,3 +617,125 @@ def _update_kernel(
     w = np.maximum(w / w.sum(), mode_floor)
     mu[:] = w / w.sum()
     return nis_out
+
+
+@numba.njit(cache=True)
+def _update_all_kernel(
+    f: np.ndarray,
+    force_jac: np.ndarray,
+    z: np.ndarray,
+    usable: np.ndarray,
+    H: np.ndarray,
+    T: np.ndarray,
+    c: np.ndarray,
+    gate1: float,
+    onset: float,
+    onset_var: float,
+    r_max: float,
+    mode_floor: float,
+    reinit_after: int,
+    limits: np.ndarray,
+    ys: np.ndarray,
+    Ps: np.ndarray,
+    rejected: np.ndarray,
+    q_good: np.ndarray,
+    mu: np.ndarray,
+    e_mix: np.ndarray,
+    used: np.ndarray,
+) -> tuple[int, float, int, float, int]:
+    """The bank's update: eq. (14), the onset test, the gate, eqs. (17)-(20), the checks.
+
+    ``H`` (n, nz, ny) takes the force rows of ``force_jac`` (n, 2, nx + nu +
+    2) ``[df/dx | df/du | df/dp | df/dr]``; the innovations are ``z - (q,
+    f)`` (f (n, 2) [N]), 0 where not ``usable`` (nz,) bool. An onset (the
+    best mode's NIS above ``onset``, or a component failing the gate ``gate1``,
+    :func:`_gate_kernel`) adds ``onset_var`` [N^2] to every mode's push
+    variance and gates again. ``rejected`` (nz,) int counts each component's
+    consecutive rejections in place; ``used`` (nz,) bool gets the components
+    used. Then :func:`_update_kernel` in place on ``ys`` (n, ny), ``Ps`` (n,
+    ny, ny) and into ``mu`` (n,) (``c`` (n,) the predicted mode
+    probabilities); ``e_mix`` (nz,) gets ``mu @ e`` (non-finite entries 0)
+    and ``q_good`` (nq,) the angles when all were used. ``limits`` (3, ny):
+    the divergence bounds of each mode's y from below and above, of its
+    variances from above.
+
+    Returns:
+        ``(status, nis, gated, best, first_gated)``: status 0, ``_SINGULAR``
+        (no update made), ``_REJECTED`` (a component rejected
+        ``reinit_after`` consecutive steps) or ``_DIVERGED``; the mixed NIS;
+        the components gated; the best mode's NIS (0 with no component) and
+        the components the first gate rejected (an onset when not 0 or when
+        best > onset).
+    """
+    n, nz, ny = H.shape
+    nx, nq = ny - 2, nz - 2
+    width = force_jac.shape[2]
+    e = np.empty((n, nz))
+    for j in range(n):
+        for row in range(2):
+            for b in range(nx):
+                H[j, nq + row, b] = force_jac[j, row, b]
+            H[j, nq + row, nx] = force_jac[j, row, width - 2]
+            H[j, nq + row, nx + 1] = force_jac[j, row, width - 1]
+        for i in range(nz):
+            if usable[i]:
+                e[j, i] = z[i] - (ys[j, i] if i < nq else f[j, i - nq])
+            else:
+                e[j, i] = 0.0
+    idx = np.flatnonzero(usable)
+    best = _nis_kernel(Ps, H, T, e, idx) if idx.size else 0.0
+    gated_mask = np.zeros(nz, dtype=np.bool_)
+    _gate_kernel(c, Ps, H, T, e, idx, gate1, gated_mask)
+    first_gated = 0
+    for i in range(nz):
+        first_gated += gated_mask[i]
+    if best > onset or first_gated:
+        for j in range(n):
+            Ps[j, nx, nx] += onset_var
+        gated_mask[:] = False
+        _gate_kernel(c, Ps, H, T, e, idx, gate1, gated_mask)
+    gated = 0
+    for i in range(nz):
+        used[i] = usable[i] and not gated_mask[i]
+        rejected[i] = rejected[i] + 1 if gated_mask[i] else 0
+        gated += gated_mask[i]
+    nis = _update_kernel(ys, Ps, H, T, e, np.flatnonzero(used), c, r_max, mode_floor, mu)
+    if not math.isfinite(nis):
+        return _SINGULAR, nis, gated, best, first_gated
+    for i in range(nz):
+        acc = 0.0
+        for j in range(n):
+            acc += mu[j] * e[j, i]
+        e_mix[i] = acc if math.isfinite(acc) else 0.0
+    if used[:nq].all():
+        q_good[:] = z[:nq]
+    if rejected.max() >= reinit_after:
+        return _REJECTED, nis, gated, best, first_gated
+    for j in range(n):
+        for a in range(ny):
+            if not (limits[0, a] <= ys[j, a] <= limits[1, a] and 0.0 < Ps[j, a, a] < limits[2, a]):
+                return _DIVERGED, nis, gated, best, first_gated
+    return 0, nis, gated, best, first_gated
+
+
+@numba.njit(cache=True)
+def _combine_kernel(
+    mu: np.ndarray, ys: np.ndarray, Ps: np.ndarray, y: np.ndarray, var: np.ndarray
+) -> None:
+    """The mixture's mean ``y = sum_j mu_j y_j`` (ny,) and variances ``var`` (ny,).
+
+    ``var = sum_j mu_j (diag P_j + (y_j - y)^2)`` from ``mu`` (n,), ``ys``
+    (n, ny) and ``Ps`` (n, ny, ny).
+    """
+    n, ny = ys.shape
+    for a in range(ny):
+        acc = 0.0
+        for j in range(n):
+            acc += mu[j] * ys[j, a]
+        y[a] = acc
+    for a in range(ny):
+        acc = 0.0
+        for j in range(n):
+            d = ys[j, a] - y[a]
+            acc += mu[j] * (Ps[j, a, a] + d * d)
+        var[a] = acc

@@ -237,6 +237,7 @@ class Robot:
         self._ddq = self.data.ddq
         self._dhg_linear = self.data.dhg.linear
         self._r_limit = float(self.lengths[self.push_link]) + 1e-12
+        self._scratch_rates = np.empty((4, self.nx))
         self._weight = self.total_mass * self.g
 
     # ------------------------------------------------------------------ building
@@ -604,6 +605,87 @@ class Robot:
             f,
             jac,
         )
+
+    def _predict_many_fast(
+        self,
+        xs: np.ndarray,
+        u: np.ndarray,
+        p: np.ndarray,
+        r: np.ndarray,
+        rk4: bool,
+        x_next: np.ndarray,
+        jac: np.ndarray,
+    ) -> None:
+        """:meth:`predict_derivatives_many` into preallocated arrays, for a bank of filters.
+
+        The same arithmetic, without allocation: into ``x_next`` (n, nx) and
+        ``jac`` (n, nx, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and
+        ``r`` (n,) must have their shapes.
+
+        Raises:
+            ValueError: As :meth:`predict_derivatives_many`, for a non-finite
+                value or a push off the link.
+        """
+        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
+        model, data, chain, k, h = self.model, self.data, self._chain, self.push_link, self.T
+        ddq, jac_a, rates = self._ddq, self._scratch_jac_a, self._scratch_rates
+        for j in range(xs.shape[0]):
+            x, pj, rj = xs[j], p[j], r[j]
+            if not _torque_terms_kernel(x, u, pj, rj, chain, k, self._r_limit, q, v, tau, w):
+                self._check_many(xs, u, p, r)
+            a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
+            _euler_step_kernel(x, ddq, a_q, a_v, minv, w, h, jac_a, x_next[j], jac[j])
+            if rk4:
+                for stage in range(1, 4):
+                    _rk4_point_kernel(x, rates, stage, ddq, h, u, pj, rj, chain, k, q, v, tau)
+                    pin.aba(model, data, q, v, tau)
+                _rk4_point_kernel(x, rates, 4, ddq, h, u, pj, rj, chain, k, q, v, tau)
+                _rk4_sum_kernel(x, rates, h, x_next[j])
+
+    def _force_many_fast(
+        self,
+        xs: np.ndarray,
+        u: np.ndarray,
+        p: np.ndarray,
+        r: np.ndarray,
+        f: np.ndarray,
+        jac: np.ndarray,
+    ) -> None:
+        """:meth:`ankle_force_derivatives_many` into preallocated arrays, for a bank of filters.
+
+        The same arithmetic, without allocation: into ``f`` (n, 2) [N] and
+        ``jac`` (n, 2, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and
+        ``r`` (n,) must have their shapes.
+
+        Raises:
+            ValueError: As :meth:`ankle_force_derivatives_many`, for a
+                non-finite value or a push off the link.
+        """
+        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
+        model, data, chain, k = self.model, self.data, self._chain, self.push_link
+        for j in range(xs.shape[0]):
+            x, pj = xs[j], p[j]
+            if not _torque_terms_kernel(x, u, pj, r[j], chain, k, self._r_limit, q, v, tau, w):
+                self._check_many(xs, u, p, r)
+            a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
+            _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(
+                model, data, q, v, self._ddq
+            )
+            _accel_force_kernel(
+                a_q,
+                a_v,
+                minv,
+                w,
+                h_q,
+                h_v,
+                h_a,
+                self._dhg_linear,
+                pj,
+                self._weight,
+                self._scratch_jac_a,
+                f[j],
+                jac[j],
+            )
 
     def predict_derivatives_many(
         self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray, rk4: bool = True
@@ -1209,6 +1291,42 @@ def _rk4_stage_kernel(
     _push_torque_kernel(s[: u.shape[0]], p, r, chain, k, tau)
     for i in range(u.shape[0]):
         tau[i] += u[i]
+
+
+@numba.njit(cache=True)
+def _rk4_point_kernel(
+    x: np.ndarray,
+    rates: np.ndarray,
+    stage: int,
+    a: np.ndarray,
+    h: float,
+    u: np.ndarray,
+    p: float,
+    r: float,
+    chain: np.ndarray,
+    k: int,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+) -> None:
+    """One RK4 stage over h: the last point's rate, then the next point (stage < 4).
+
+    ``rates[stage - 1]`` (nx,) becomes ``(v, a)`` of the last point (its
+    velocity in ``v`` (nq,), ABA's ``a`` (nv,) there); for stage 1-3 the next
+    point ``x + c rates[stage - 1]`` (c = h/2, h/2, h) goes to ``q``, ``v``
+    with its torque ``u + J_c^T F`` in ``tau``, as :func:`_rk4_stage_kernel`.
+    """
+    n = q.shape[0]
+    for i in range(n):
+        rates[stage - 1, i] = v[i]
+        rates[stage - 1, n + i] = a[i]
+    if stage < 4:
+        c = h if stage == 3 else 0.5 * h
+        s = np.empty(x.shape[0])
+        _rk4_stage_kernel(x, rates[stage - 1], c, u, p, r, chain, k, s, tau)
+        for i in range(n):
+            q[i] = s[i]
+            v[i] = s[n + i]
 
 
 @numba.njit(cache=True)

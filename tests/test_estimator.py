@@ -440,6 +440,28 @@ def test_step_time_guard(yardstick):
 # ------------------------------------------- the multiple-model estimator
 
 
+def test_push_imm_step_time_guard(yardstick):
+    """Guard only: 18 reference workloads (tests/conftest.py), 3x the 5.8 measured.
+
+    The figure in seconds is benchmarks/bench_estimator.py's.
+    """
+    from rt_balance.push_imm import PushImm
+
+    imm = PushImm(ROBOT)
+    rest = np.array([0.0, 0.0, 0.0, ROBOT.total_mass * ROBOT.g])
+    zs = rest + SIGMA * np.random.default_rng(9).standard_normal((300, 4))
+    u = np.zeros(2)
+    times = []
+    for z in zs:
+        t0 = time.perf_counter()
+        est = imm.step(u, z)
+        times.append(time.perf_counter() - t0)
+        yardstick.tick()
+    assert est.resets == 0 and est.used.all()
+    ratio = np.median(times) / yardstick.unit
+    assert ratio < 18.0, f"{ratio:.1f} reference workloads"
+
+
 @pytest.mark.parametrize("kind", list(FAULTS))
 def test_push_imm_faults_stay_finite(kind):
     from rt_balance.push_imm import PushImm

@@ -336,9 +336,11 @@ def test_prediction_follows_the_continuous_dynamics(robot):
 
 @pytest.mark.parametrize("name", ["two_link", "three_link_human"])
 def test_filter_fast_paths_are_the_public_methods(name):
-    """The filters' allocation-free _step_fast and _force_fast equal the public methods bitwise.
+    """The filters' allocation-free paths equal the public methods bitwise.
 
-    Including the errors: a non-finite value or a push off the link raises the same ValueError.
+    _step_fast, _force_fast and the bank's _predict_many_fast (RK4 and Euler),
+    _force_many_fast. Including the errors: a non-finite value or a push off
+    the link raises the same ValueError.
     """
     robot = rb.Robot.from_urdf(bundled_urdf(name))
     nx, nu = robot.nx, robot.nu
@@ -354,6 +356,30 @@ def test_filter_fast_paths_are_the_public_methods(name):
         robot._force_fast(x, u, p, r, f, force_jac)
         np.testing.assert_array_equal(f, a.f)
         np.testing.assert_array_equal(force_jac, np.column_stack((a.dx, a.du, a.dp, a.dr)))
+    points = list(random_points(robot, np.random.default_rng(6), 12))
+    xs = np.array([pt[0] for pt in points])
+    p = np.array([pt[2] for pt in points])
+    r = np.minimum([pt[3] for pt in points], float(robot.lengths[robot.push_link]))
+    u = points[0][1]
+    for rk4 in (True, False):
+        want = robot.predict_derivatives_many(xs, u, p, r, rk4)
+        got = np.empty_like(want[0]), np.empty_like(want[1])
+        robot._predict_many_fast(xs, u, p, r, rk4, *got)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+    want = robot.ankle_force_derivatives_many(xs, u, p, r)
+    got = np.empty_like(want[0]), np.empty_like(want[1])
+    robot._force_many_fast(xs, u, p, r, *got)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for fast in (robot._predict_many_fast, robot._force_many_fast):
+        bad = xs.copy()
+        bad[3, 1] = math.nan
+        extra = (True,) if fast == robot._predict_many_fast else ()
+        with pytest.raises(ValueError, match="not finite"):
+            fast(bad, u, p, r, *extra, *got)
+        with pytest.raises(ValueError, match="off the"):
+            fast(xs, u, p, r + 5.0, *extra, *got)
     x, u = np.zeros(nx), np.zeros(nu)
     for fast in ((robot._step_fast, x_next, step_jac), (robot._force_fast, f, force_jac)):
         with pytest.raises(ValueError, match="not finite"):
