@@ -561,20 +561,20 @@ class Ekf:
     ) -> Estimate:
         y = self._y.copy()
         nx = self.nx
-        return Estimate(
-            x=y[:nx],
-            p=float(y[nx]),
-            r=float(y[nx + 1]),
-            y=y,
-            P_diag=self._P.diagonal().copy(),
-            nis=nis,
-            innovation=e if math.isfinite(sum(e.tolist())) else np.where(np.isfinite(e), e, 0.0),
-            used=used,
-            dropped=dropped,
-            gated=gated,
-            outliers=self.outliers,
-            reinitialised=reinit,
-            resets=self.resets,
+        return Estimate(  # positional, in the order of the fields: a third cheaper
+            y[:nx],
+            float(y[nx]),
+            float(y[nx + 1]),
+            y,
+            self._P.diagonal().copy(),
+            nis,
+            e if math.isfinite(sum(e.tolist())) else np.where(np.isfinite(e), e, 0.0),
+            used,
+            dropped,
+            gated,
+            self.outliers,
+            reinit,
+            self.resets,
         )
 
 

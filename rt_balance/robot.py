@@ -235,8 +235,13 @@ class Robot:
         self._scratch_w = np.empty((n, n + 2))
         self._scratch_jac_a = np.empty((n, width))
         self._ddq = self.data.ddq
-        self._dhg_linear = self.data.dhg.linear
         self._r_limit = float(self.lengths[self.push_link]) + 1e-12
+        # Each link's mass-weighted segment (x, z) [kg m] in its own frame: its mass
+        # times its centre of mass, plus the mass of the links above it times its length.
+        masses = np.array([self.model.inertias[j + 1].mass for j in range(n)])
+        self._segments = np.array([self.model.inertias[j + 1].lever[::2] for j in range(n)])
+        self._segments *= masses[:, None]
+        self._segments[:-1, 1] += np.cumsum(masses[::-1])[::-1][1:] * self.lengths[:-1]
         self._scratch_rates = np.empty((4, self.nx))
         self._weight = self.total_mass * self.g
 
@@ -573,10 +578,12 @@ class Robot:
     ) -> None:
         """:meth:`ankle_force_derivatives` into preallocated arrays, for a filter's update.
 
-        The same arithmetic, without the record or any allocation: the force
-        into ``f`` (2,) [N], its Jacobian ``[df/dx | df/du | df/dp | df/dr]``
-        into ``jac`` (2, nx + nu + 2). ``x`` (nx,) and ``u`` (nu,) must have
-        their shapes.
+        Without the record or any allocation, and with the centre of mass's
+        acceleration and its derivatives in closed form (:func:`_com_force_kernel`)
+        instead of Pinocchio's centroidal derivatives (equal to about 1e-15
+        relative): the force into ``f`` (2,) [N], its Jacobian ``[df/dx |
+        df/du | df/dp | df/dr]`` into ``jac`` (2, nx + nu + 2). ``x`` (nx,) and
+        ``u`` (nu,) must have their shapes.
 
         Raises:
             ValueError: As :meth:`ankle_force_derivatives`, for a non-finite
@@ -587,18 +594,16 @@ class Robot:
             x, u, p, r, self._chain, self.push_link, self._r_limit, q, v, tau, w
         ):
             self._check_state(x, u, p, r)
-        model, data = self.model, self.data
-        a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, self._ddq)
-        _accel_force_kernel(
+        a_q, a_v, minv = pin.computeABADerivatives(self.model, self.data, q, v, tau)
+        _com_force_kernel(
+            q,
+            v,
+            self._ddq,
+            self._segments,
             a_q,
             a_v,
             minv,
             w,
-            h_q,
-            h_v,
-            h_a,
-            self._dhg_linear,
             p,
             self._weight,
             self._scratch_jac_a,
@@ -653,9 +658,9 @@ class Robot:
     ) -> None:
         """:meth:`ankle_force_derivatives_many` into preallocated arrays, for a bank of filters.
 
-        The same arithmetic, without allocation: into ``f`` (n, 2) [N] and
-        ``jac`` (n, 2, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and
-        ``r`` (n,) must have their shapes.
+        :meth:`_force_fast` at each point: into ``f`` (n, 2) [N] and ``jac``
+        (n, 2, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and ``r`` (n,)
+        must have their shapes.
 
         Raises:
             ValueError: As :meth:`ankle_force_derivatives_many`, for a
@@ -668,18 +673,15 @@ class Robot:
             if not _torque_terms_kernel(x, u, pj, r[j], chain, k, self._r_limit, q, v, tau, w):
                 self._check_many(xs, u, p, r)
             a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-            _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(
-                model, data, q, v, self._ddq
-            )
-            _accel_force_kernel(
+            _com_force_kernel(
+                q,
+                v,
+                self._ddq,
+                self._segments,
                 a_q,
                 a_v,
                 minv,
                 w,
-                h_q,
-                h_v,
-                h_a,
-                self._dhg_linear,
                 pj,
                 self._weight,
                 self._scratch_jac_a,
@@ -1373,25 +1375,70 @@ def _force_kernel(
 
 
 @numba.njit(cache=True)
-def _accel_force_kernel(
+def _com_force_kernel(
+    q: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    segments: np.ndarray,
     a_q: np.ndarray,
     a_v: np.ndarray,
     minv: np.ndarray,
     w: np.ndarray,
-    h_q: np.ndarray,
-    h_v: np.ndarray,
-    h_a: np.ndarray,
-    hdot: np.ndarray,
     p: float,
     weight: float,
     jac_a: np.ndarray,
     f: np.ndarray,
     jac: np.ndarray,
 ) -> None:
-    """The ankle force ``f`` (2,) [N] and its Jacobian ``jac`` (2, nx + nu + 2) from ABA's.
+    """The ankle force ``f`` (2,) [N] and its Jacobian ``jac`` (2, nx + nu + 2), in closed form.
 
-    :func:`_accel_jacobian_kernel` into ``jac_a`` (nv, nx + nu + 2), then
-    :func:`_force_kernel`; ``weight`` is ``m g`` [N].
+    For the planar chain, with absolute angles ``phi_k``, rates ``omega_k``
+    and accelerations ``alpha_k`` (sums over the joints up to k) and ``G_k =
+    R(phi_k) D_k`` each link's mass-weighted segment ``D_k`` (``segments``
+    (nq, 2) [kg m]: its mass times its centre of mass, plus the mass above it
+    times its length, in its own frame) turned into the world, the rate of
+    the linear momentum is ``m a_com = sum_k (alpha_k J G_k - omega_k^2 G_k)``
+    with ``J (x, z) = (-z, x)`` (d/dphi of a rotation about -y), so::
+
+        d/dq_j = sum_{k >= j} (-alpha_k G_k - omega_k^2 J G_k)
+        d/dv_j = sum_{k >= j} -2 omega_k G_k        d/da_j = sum_{k >= j} J G_k
+
+    chained with the accelerations' Jacobian (:func:`_accel_jacobian_kernel`
+    from ABA's ``a`` (nv,), ``a_q``, ``a_v``, ``minv`` and the push's ``w``,
+    into ``jac_a`` (nv, nx + nu + 2)); ``f = m a_com - (p, 0) + (0, weight)``,
+    ``weight = m g`` [N]. It matches Pinocchio's centroidal derivatives
+    (:func:`_force_kernel`) to rounding.
     """
+    n, width = jac_a.shape
     _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
-    _force_kernel(h_q, h_v, h_a, jac_a, hdot, p, weight, f, jac)
+    h = np.zeros((2, 3 * n))  # [d/dq | d/dv | d/da] of m a_com, (x, z) rows
+    phi, omega, alpha = 0.0, 0.0, 0.0
+    fx, fz = 0.0, 0.0
+    for k in range(n):
+        phi += q[k]
+        omega += v[k]
+        alpha += a[k]
+        cos, sin = math.cos(phi), math.sin(phi)
+        gx = segments[k, 0] * cos - segments[k, 1] * sin
+        gz = segments[k, 0] * sin + segments[k, 1] * cos
+        fx += -alpha * gz - omega * omega * gx
+        fz += alpha * gx - omega * omega * gz
+        for j in range(k + 1):
+            h[0, j] += -alpha * gx + omega * omega * gz
+            h[1, j] += -alpha * gz - omega * omega * gx
+            h[0, n + j] -= 2.0 * omega * gx
+            h[1, n + j] -= 2.0 * omega * gz
+            h[0, 2 * n + j] -= gz
+            h[1, 2 * n + j] += gx
+    for row in range(2):
+        for col in range(width):
+            acc = 0.0
+            for m in range(n):
+                acc += h[row, 2 * n + m] * jac_a[m, col]
+            jac[row, col] = acc
+        for j in range(n):
+            jac[row, j] += h[row, j]
+            jac[row, n + j] += h[row, n + j]
+    jac[0, width - 2] -= 1.0
+    f[0] = fx - p
+    f[1] = fz + weight

@@ -336,11 +336,13 @@ def test_prediction_follows_the_continuous_dynamics(robot):
 
 @pytest.mark.parametrize("name", ["two_link", "three_link_human"])
 def test_filter_fast_paths_are_the_public_methods(name):
-    """The filters' allocation-free paths equal the public methods bitwise.
+    """The filters' allocation-free paths against the public methods.
 
-    _step_fast, _force_fast and the bank's _predict_many_fast (RK4 and Euler),
-    _force_many_fast. Including the errors: a non-finite value or a push off
-    the link raises the same ValueError.
+    _step_fast and the bank's _predict_many_fast (RK4 and Euler) bitwise;
+    _force_fast and _force_many_fast (the centre of mass in closed form, not
+    Pinocchio's centroidal derivatives) to 1e-12 of each row's largest entry
+    (measured 1.5e-13 on the three-link model). Including the errors: a
+    non-finite value or a push off the link raises the same ValueError.
     """
     robot = rb.Robot.from_urdf(bundled_urdf(name))
     nx, nu = robot.nx, robot.nu
@@ -354,8 +356,8 @@ def test_filter_fast_paths_are_the_public_methods(name):
         np.testing.assert_array_equal(step_jac, np.column_stack((d.fx, d.fu, d.fp, d.fr)))
         a = robot.ankle_force_derivatives(x, u, p, r)
         robot._force_fast(x, u, p, r, f, force_jac)
-        np.testing.assert_array_equal(f, a.f)
-        np.testing.assert_array_equal(force_jac, np.column_stack((a.dx, a.du, a.dp, a.dr)))
+        assert_close_rows(f[None], a.f[None])
+        assert_close_rows(force_jac, np.column_stack((a.dx, a.du, a.dp, a.dr)))
     points = list(random_points(robot, np.random.default_rng(6), 12))
     xs = np.array([pt[0] for pt in points])
     p = np.array([pt[2] for pt in points])
@@ -370,8 +372,8 @@ def test_filter_fast_paths_are_the_public_methods(name):
     want = robot.ankle_force_derivatives_many(xs, u, p, r)
     got = np.empty_like(want[0]), np.empty_like(want[1])
     robot._force_many_fast(xs, u, p, r, *got)
-    for a, b in zip(got, want, strict=True):
-        np.testing.assert_array_equal(a, b)
+    assert_close_rows(got[0], want[0])
+    assert_close_rows(got[1].reshape(-1, nx + nu + 2), want[1].reshape(-1, nx + nu + 2))
     for fast in (robot._predict_many_fast, robot._force_many_fast):
         bad = xs.copy()
         bad[3, 1] = math.nan
@@ -390,3 +392,9 @@ def test_filter_fast_paths_are_the_public_methods(name):
             fast[0](x, u, 10.0, 5.0, *fast[1:])
         with pytest.raises(ValueError, match="off the"):
             fast[0](x, u, 10.0, -0.1, *fast[1:])
+
+
+def assert_close_rows(got, want, tol=1e-12):
+    """Each row of ``got`` within ``tol`` of the largest entry of the same row of ``want``."""
+    scale = np.abs(want).max(axis=1, keepdims=True)
+    assert np.all(np.abs(got - want) <= tol * scale), np.abs(got - want).max()
