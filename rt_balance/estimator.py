@@ -434,8 +434,9 @@ class Ekf:
         In place on the estimate and its covariance (:func:`_predict_kernel`).
         """
         nx, y = self.nx, self._y
+        p, r = float(y[nx]), float(y[nx + 1])  # numba takes Python floats faster
         try:
-            self.robot._step_fast(y[:nx], u, y[nx], y[nx + 1], self._x_next, self._step_jac)
+            self.robot._step_fast(y[:nx], u, p, r, self._x_next, self._step_jac)
         except ValueError as err:
             return f"prediction failed ({err})"
         _predict_kernel(

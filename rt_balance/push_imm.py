@@ -533,12 +533,18 @@ def _nis_kernel(
     A mode whose innovation covariance is not positive definite counts as ``inf``.
     """
     best = math.inf
+    eu = np.empty((idx.size, 1))
     for j in range(Ps.shape[0]):
         _, Sn = innovation_covariance(Ps[j], H[j], T, idx)
         L, ok = cholesky(Sn)
         if ok:
-            eu = e[j][idx].reshape(-1, 1)
-            best = min(best, np.sum(eu * cho_solve(L, eu)))
+            for k in range(idx.size):
+                eu[k, 0] = e[j, idx[k]]
+            w = cho_solve(L, eu)
+            nis = 0.0
+            for k in range(idx.size):
+                nis += eu[k, 0] * w[k, 0]
+            best = min(best, nis)
     return best
 
 
@@ -560,7 +566,7 @@ def _gate_kernel(
     (H_j P_j H_j' + T + (e_j - e_mix)^2)_ii`` (c: the predicted mode
     probabilities; Ps, H, e: the modes' (n, ny, ny), (n, nz, ny), (n, nz)).
     """
-    n = Ps.shape[0]
+    n, ny = Ps.shape[0], Ps.shape[1]
     for i in idx:
         e_mix = 0.0
         for j in range(n):
@@ -568,7 +574,13 @@ def _gate_kernel(
         s_mix = 0.0
         for j in range(n):
             d = e[j, i] - e_mix
-            s_mix += c[j] * (H[j, i] @ Ps[j] @ H[j, i] + T[i, i] + d * d)
+            quad = 0.0  # (H_j P_j H_j')_ii
+            for b in range(ny):
+                hp = 0.0
+                for a in range(ny):
+                    hp += H[j, i, a] * Ps[j, a, b]
+                quad += hp * H[j, i, b]
+            s_mix += c[j] * (quad + T[i, i] + d * d)
         gated[i] = e_mix * e_mix > gate1 * s_mix
 
 

@@ -634,18 +634,19 @@ class Robot:
         q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
         model, data, chain, k, h = self.model, self.data, self._chain, self.push_link, self.T
         ddq, jac_a, rates = self._ddq, self._scratch_jac_a, self._scratch_rates
-        for j in range(xs.shape[0]):
-            x, pj, rj = xs[j], p[j], r[j]
+        # Python floats: numba takes them faster than NumPy scalars.
+        for j, (pj, rj) in enumerate(zip(p.tolist(), r.tolist(), strict=True)):
+            x = xs[j]
             if not _torque_terms_kernel(x, u, pj, rj, chain, k, self._r_limit, q, v, tau, w):
                 self._check_many(xs, u, p, r)
             a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
             _euler_step_kernel(x, ddq, a_q, a_v, minv, w, h, jac_a, x_next[j], jac[j])
             if rk4:
+                xj = x_next[j]
                 for stage in range(1, 4):
-                    _rk4_point_kernel(x, rates, stage, ddq, h, u, pj, rj, chain, k, q, v, tau)
+                    _rk4_point_kernel(x, rates, stage, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
                     pin.aba(model, data, q, v, tau)
-                _rk4_point_kernel(x, rates, 4, ddq, h, u, pj, rj, chain, k, q, v, tau)
-                _rk4_sum_kernel(x, rates, h, x_next[j])
+                _rk4_point_kernel(x, rates, 4, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
 
     def _force_many_fast(
         self,
@@ -668,9 +669,10 @@ class Robot:
         """
         q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
         model, data, chain, k = self.model, self.data, self._chain, self.push_link
-        for j in range(xs.shape[0]):
-            x, pj = xs[j], p[j]
-            if not _torque_terms_kernel(x, u, pj, r[j], chain, k, self._r_limit, q, v, tau, w):
+        # Python floats: numba takes them faster than NumPy scalars.
+        for j, (pj, rj) in enumerate(zip(p.tolist(), r.tolist(), strict=True)):
+            x = xs[j]
+            if not _torque_terms_kernel(x, u, pj, rj, chain, k, self._r_limit, q, v, tau, w):
                 self._check_many(xs, u, p, r)
             a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
             _com_force_kernel(
@@ -1310,13 +1312,15 @@ def _rk4_point_kernel(
     q: np.ndarray,
     v: np.ndarray,
     tau: np.ndarray,
+    x_next: np.ndarray,
 ) -> None:
-    """One RK4 stage over h: the last point's rate, then the next point (stage < 4).
+    """One RK4 stage over h: the last point's rate, then the next point or the sum.
 
-    ``rates[stage - 1]`` (nx,) becomes ``(v, a)`` of the last point (its
+    Row ``stage - 1`` of ``rates`` (4, nx) becomes ``(v, a)`` of the last point (its
     velocity in ``v`` (nq,), ABA's ``a`` (nv,) there); for stage 1-3 the next
     point ``x + c rates[stage - 1]`` (c = h/2, h/2, h) goes to ``q``, ``v``
-    with its torque ``u + J_c^T F`` in ``tau``, as :func:`_rk4_stage_kernel`.
+    with its torque ``u + J_c^T F`` in ``tau``, as :func:`_rk4_stage_kernel`;
+    after stage 4 the RK4 sum goes to ``x_next`` (nx,) (:func:`_rk4_sum_kernel`).
     """
     n = q.shape[0]
     for i in range(n):
@@ -1329,6 +1333,8 @@ def _rk4_point_kernel(
         for i in range(n):
             q[i] = s[i]
             v[i] = s[n + i]
+    else:
+        _rk4_sum_kernel(x, rates, h, x_next)
 
 
 @numba.njit(cache=True)
