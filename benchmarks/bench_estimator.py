@@ -1,7 +1,9 @@
 """Estimator timings: one control step (predict + update, eqs. 13-20) and its parts.
 
 The paper's EKF and the controllers' default, the IMM of EKFs over push
-locations (:class:`rt_balance.push_imm.PushImm`: four modes, RK4 prediction).
+locations (:class:`rt_balance.push_imm.PushImm`: four modes, RK4 prediction),
+each with the robot's allocation-free paths it calls (the public
+``step_derivatives`` and the others are benchmarks/bench_robot.py's).
 
 Measurements come from a closed-loop run (the true robot under an LQR on the true
 state, the paper's sensor noise) of the paper's 42 N push at the head, released
@@ -56,21 +58,36 @@ def main(runs: int = 20000) -> None:
 
     x = np.array([0.05, 0.3, 0.1, -0.2])
     u = np.array([5.0, -20.0])
+    nx, width = robot.nx, robot.nx + robot.nu + 2
+    x_next, step_jac = np.empty(nx), np.empty((nx, width))
+    force, force_jac = np.empty(2), np.empty((2, width))
+    modes = 4
+    xs = np.tile(x, (modes, 1))
+    ps, rs = np.full(modes, 42.0), np.linspace(0.0, robot.head, modes)
+    xs_next, steps_jac = np.empty((modes, nx)), np.empty((modes, nx, width))
+    forces, forces_jac = np.empty((modes, 2)), np.empty((modes, 2, width))
     rows = [
         ("EKF step (predict + update)", measure(replay(False), runs)),
         ("EKF step, one component dropped", measure(replay(True), runs // 4)),
+        (
+            "  of which robot._step_fast (prediction)",
+            measure(lambda: robot._step_fast(x, u, 42.0, robot.head, x_next, step_jac), runs // 4),
+        ),
+        (
+            "  of which robot._force_fast (update)",
+            measure(lambda: robot._force_fast(x, u, 42.0, robot.head, force, force_jac), runs // 4),
+        ),
         ("IMM step (4 modes, predict + update)", measure(replay(False, PushImm), runs // 4)),
         (
-            "  of which robot.predict_derivatives (RK4)",
-            measure(lambda: robot.predict_derivatives(x, u, 42.0, robot.head), runs // 4),
+            "  of which robot._predict_many_fast (4 modes, RK4)",
+            measure(
+                lambda: robot._predict_many_fast(xs, u, ps, rs, True, xs_next, steps_jac),
+                runs // 4,
+            ),
         ),
         (
-            "  of which robot.step_derivatives",
-            measure(lambda: robot.step_derivatives(x, u, 42.0, robot.head), runs // 4),
-        ),
-        (
-            "  of which robot.ankle_force_derivatives",
-            measure(lambda: robot.ankle_force_derivatives(x, u, 42.0, robot.head), runs // 4),
+            "  of which robot._force_many_fast (4 modes)",
+            measure(lambda: robot._force_many_fast(xs, u, ps, rs, forces, forces_jac), runs // 4),
         ),
     ]
     print(table(rows, "us", {"EKF step (predict + update)": "<= 50 us median"}))
