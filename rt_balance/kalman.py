@@ -3,7 +3,9 @@
 The filters' covariances are 6 x 6 for the paper's robot and the measurement
 has four components: each NumPy call on matrices that small costs its call
 overhead, not its arithmetic, and a filter step makes a few dozen of them.
-These numba kernels do a prediction's or an update's algebra in one call each.
+These numba kernels do a prediction's or an update's algebra in one call each,
+with the matrix products as loops (numba's BLAS calls on 6 x 6 cost more than
+the arithmetic).
 
 Notation as in :mod:`rt_balance.estimator`: ``y`` (ny,) the augmented state,
 ``P`` (ny, ny) its covariance, ``H`` (nz, ny) the measurement Jacobian, ``T``
@@ -40,7 +42,20 @@ def predict_anchored(
     """
     ny = y.shape[0]
     last = ny - 1
-    Pn = F @ P @ F.T + S
+    FP = np.empty((ny, ny))
+    for a in range(ny):
+        for b in range(ny):
+            acc = 0.0
+            for t in range(ny):
+                acc += F[a, t] * P[t, b]
+            FP[a, b] = acc
+    Pn = np.empty((ny, ny))
+    for a in range(ny):
+        for b in range(ny):
+            acc = 0.0
+            for t in range(ny):
+                acc += FP[a, t] * F[b, t]
+            Pn[a, b] = acc + S[a, b]
     s = Pn[last, last] + var
     gain = (target - y[last]) / s
     pr = Pn[last, :].copy()

@@ -228,12 +228,14 @@ class Robot:
         self._base = self.model.jointPlacements[1].translation[::2].tolist()
         # The kernels' chain: the first joint's (x, z) [m], then every link's length [m].
         self._chain = np.concatenate((self._base, self.lengths)).astype(float)
-        # Scratch of the filters' fast paths (:meth:`_step_fast`, :meth:`_force_fast`),
-        # and Pinocchio's outputs as views into ``data`` (each call overwrites them).
+        # Scratch of the filters' allocation-free paths (_step_fast, _force_fast and
+        # the bank's), and ABA's accelerations as a view into ``data`` (each call
+        # overwrites them in place).
         n, width = self.nq, self.nx + self.nu + 2
         self._scratch_q, self._scratch_v, self._scratch_tau = np.empty(n), np.empty(n), np.empty(n)
         self._scratch_w = np.empty((n, n + 2))
         self._scratch_jac_a = np.empty((n, width))
+        self._scratch_rates = np.empty((4, self.nx))
         self._ddq = self.data.ddq
         self._r_limit = float(self.lengths[self.push_link]) + 1e-12
         # Each link's mass-weighted segment (x, z) [kg m] in its own frame: its mass
@@ -242,7 +244,6 @@ class Robot:
         self._segments = np.array([self.model.inertias[j + 1].lever[::2] for j in range(n)])
         self._segments *= masses[:, None]
         self._segments[:-1, 1] += np.cumsum(masses[::-1])[::-1][1:] * self.lengths[:-1]
-        self._scratch_rates = np.empty((4, self.nx))
         self._weight = self.total_mass * self.g
 
     # ------------------------------------------------------------------ building
@@ -580,8 +581,8 @@ class Robot:
 
         Without the record or any allocation, and with the centre of mass's
         acceleration and its derivatives in closed form (:func:`_com_force_kernel`)
-        instead of Pinocchio's centroidal derivatives (equal to about 1e-15
-        relative): the force into ``f`` (2,) [N], its Jacobian ``[df/dx |
+        instead of Pinocchio's centroidal derivatives (equal to about 1e-13 of
+        each row's largest entry): the force into ``f`` (2,) [N], its Jacobian ``[df/dx |
         df/du | df/dp | df/dr]`` into ``jac`` (2, nx + nu + 2). ``x`` (nx,) and
         ``u`` (nu,) must have their shapes.
 
