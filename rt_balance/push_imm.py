@@ -65,7 +65,8 @@ a push's onset from standing the bank can first take the other hypothesis (a
 backward push low on the torso for a forward one at the head: the mode
 probabilities wander while there is no push to locate) and re-initialises
 once when the ankle force keeps disagreeing, 40 ms later. Four modes cost
-about three EKF steps.
+about four EKF steps (benchmarks/bench_estimator.py: 139 against 32 us in a
+quiet period), most of it the RK4 prediction's extra ABA calls.
 
 Hardening as in :class:`~rt_balance.estimator.Ekf`: Joseph-form updates kept
 symmetric; non-finite, absurd or stuck components dropped; a component whose
