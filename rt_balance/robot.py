@@ -218,13 +218,6 @@ class Robot:
             self.push_link += self.nq
         if not 0 <= self.push_link < self.nq:
             raise RobotModelError(f"push link {self.push_link} is not a link of {self.name}.")
-        # The semi-implicit Euler step's Jacobian is offset + scale * [a_*; a_*].
-        width = self.nx + self.nu + 2
-        self._step_scale = np.repeat([self.T**2, self.T], self.nq)[:, None]
-        self._step_offset = np.zeros((self.nx, width))
-        self._step_offset[: self.nq, : self.nq] = np.eye(self.nq)
-        self._step_offset[: self.nq, self.nq : self.nx] = self.T * np.eye(self.nq)
-        self._step_offset[self.nq :, self.nq : self.nx] = np.eye(self.nq)
         self._base = self.model.jointPlacements[1].translation[::2].tolist()
         # The kernels' chain: the first joint's (x, z) [m], then every link's length [m].
         self._chain = np.concatenate((self._base, self.lengths)).astype(float)
@@ -394,40 +387,6 @@ class Robot:
         tau = np.empty(self.nq)
         _push_torque_kernel(q, float(p), float(r), self._chain, self.push_link, tau)
         return tau
-
-    def _push_terms_batch(
-        self, q: np.ndarray, p: np.ndarray, r: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_push_terms` for many points at once.
-
-        Args:
-            q: (N, nq) joint angles. p: (N,) pushes [N]. r: (N,) locations [m].
-
-        Returns:
-            tau: (N, nq) ``J_c^T F`` [N m]; w: (N, nq, nq + 2)
-            ``[d tau/dq | d tau/dp | d tau/dr]``.
-        """
-        k, n, N = self.push_link, self.nq, q.shape[0]
-        phi = np.cumsum(q[:, : k + 1], axis=1)
-        sin, cos = np.sin(phi), np.cos(phi)
-        lengths = np.empty((N, k + 1))
-        lengths[:, :k] = self.lengths[:k]
-        lengths[:, k] = r
-        ox = np.zeros((N, k + 2))
-        oz = np.zeros((N, k + 2))
-        ox[:, 1:] = np.cumsum(-lengths * sin, axis=1)
-        oz[:, 1:] = np.cumsum(lengths * cos, axis=1)
-        ox += self._base[0]
-        oz += self._base[1]
-        jx = oz[:, : k + 1] - oz[:, -1:]
-        tau = np.zeros((N, n))
-        w = np.zeros((N, n, n + 2))
-        tau[:, : k + 1] = p[:, None] * jx
-        w[:, : k + 1, n] = jx
-        w[:, : k + 1, n + 1] = -(p * cos[:, k])[:, None]
-        later = np.maximum.outer(np.arange(k + 1), np.arange(k + 1))
-        w[:, : k + 1, : k + 1] = p[:, None, None] * (ox[:, later] - ox[:, -1, None, None])
-        return tau, w
 
     def _push_point(self, q: np.ndarray, r: float) -> np.ndarray:
         """World position (x, z) [m] of the push point at ``r`` on the pushed link."""
@@ -871,9 +830,11 @@ class Robot:
     ) -> TrajectoryDerivatives:
         """:meth:`step_derivatives` and :meth:`ankle_force_derivatives` at N points.
 
-        One ABA-derivative and one centroidal-derivative evaluation per knot; the
-        push terms and the chain rule run on all knots at once. The Jacobians
-        w.r.t. p and r are left out.
+        One ABA-derivative and one centroidal-derivative evaluation per knot, and
+        around them the compiled kernels of :meth:`step_derivatives` and
+        :meth:`ankle_force_derivatives` (the push's terms, the chain rule through
+        ``M^-1``, eq. 2), writing into the outputs. The Jacobians w.r.t. p and r
+        are left out of the result.
 
         Args:
             xs: (N, nx) states. us: (N, nu) torques [N m]. push: (N, 2) ``(p, r)``.
@@ -881,7 +842,7 @@ class Robot:
         Raises:
             ValueError: A shape, a non-finite value or a push off the link.
         """
-        nq, nx, nu = self.nq, self.nx, self.nu
+        nx, nu = self.nx, self.nu
         xs = np.ascontiguousarray(xs, dtype=float)
         us = np.ascontiguousarray(us, dtype=float)
         push = np.asarray(push, dtype=float)
@@ -897,38 +858,55 @@ class Robot:
         on_link = (push[:, 1] >= 0.0) & (push[:, 1] <= length + 1e-12)
         if not (np.all(np.isfinite(push)) and np.all(on_link)):
             raise ValueError(f"every push must be finite and lie on the link (0 to {length} m).")
-        tau_p, w = self._push_terms_batch(xs[:, :nq], push[:, 0], push[:, 1])
-        tau = np.ascontiguousarray(us + tau_p)
-        a = np.empty((N, nq))
-        a_q = np.empty((N, nq, nq))
-        a_v = np.empty((N, nq, nq))
-        minv = np.empty((N, nq, nq))
-        h_q = np.empty((N, 2, nq))
-        h_v = np.empty((N, 2, nq))
-        h_a = np.empty((N, 2, nq))
-        hdot = np.empty((N, 2))
-        model, data = self.model, self.data
-        for k in range(N):
-            q, v = xs[k, :nq], xs[k, nq:]
-            a_q[k], a_v[k], minv[k] = pin.computeABADerivatives(model, data, q, v, tau[k])
-            a[k] = data.ddq
-            _, dq, dv, da = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a[k])
-            h_q[k], h_v[k], h_a[k] = dq[:3:2], dv[:3:2], da[:3:2]
-            hdot[k] = data.dhg.linear[::2]
-        pw = minv @ w
-        jac_a = np.concatenate((a_q + pw[:, :, :nq], a_v, minv), axis=2)
-        jac = self._step_offset[:, : nx + nu] + self._step_scale * np.concatenate(
-            (jac_a, jac_a), axis=1
+        width = nx + nu + 2
+        x_next = np.empty((N, nx))
+        jac = np.empty((N, nx, width))
+        force = np.empty((N, 2))
+        force_jac = np.empty((N, 2, width))
+        model, data, chain, link, T = self.model, self.data, self._chain, self.push_link, self.T
+        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
+        ddq, jac_a, weight, r_limit = self._ddq, self._scratch_jac_a, self._weight, self._r_limit
+        push = np.ascontiguousarray(push)
+        _torque_terms_kernel(
+            xs[0], us[0], push[0, 0], push[0, 1], chain, link, r_limit, q, v, tau, w
         )
-        force_jac = h_a @ jac_a
-        force_jac[:, :, :nq] += h_q
-        force_jac[:, :, nq:nx] += h_v
-        v_next = xs[:, nq:] + self.T * a
-        x_next = np.concatenate((xs[:, :nq] + self.T * v_next, v_next), axis=1)
-        force = hdot + np.stack((-push[:, 0], np.full(N, self.total_mass * self.g)), axis=1)
-        fx, fu = jac[:, :, :nx], jac[:, :, nx:]
+        for k in range(N):
+            a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
+            _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, ddq)
+            _trajectory_knot_kernel(
+                k,
+                xs,
+                us,
+                push,
+                ddq,
+                a_q,
+                a_v,
+                minv,
+                h_q,
+                h_v,
+                h_a,
+                data.dhg.linear,
+                chain,
+                link,
+                T,
+                weight,
+                q,
+                v,
+                tau,
+                w,
+                jac_a,
+                x_next,
+                jac,
+                force,
+                force_jac,
+            )
         return TrajectoryDerivatives(
-            x_next, fx, fu, force, force_jac[:, :, :nx], force_jac[:, :, nx:]
+            x_next,
+            jac[:, :, :nx],
+            jac[:, :, nx : nx + nu],
+            force,
+            force_jac[:, :, :nx],
+            force_jac[:, :, nx : nx + nu],
         )
 
     def cop(self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0) -> float:
@@ -1275,6 +1253,60 @@ def _euler_step_kernel(
     _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
     _euler_jacobian_kernel(jac_a, h, jac)
     _euler_state_kernel(x, a, h, x_next)
+
+
+@numba.njit(cache=True)
+def _trajectory_knot_kernel(
+    k: int,
+    xs: np.ndarray,
+    us: np.ndarray,
+    push: np.ndarray,
+    a: np.ndarray,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
+    h_q: np.ndarray,
+    h_v: np.ndarray,
+    h_a: np.ndarray,
+    hdot: np.ndarray,
+    chain: np.ndarray,
+    link: int,
+    h: float,
+    weight: float,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+    w: np.ndarray,
+    jac_a: np.ndarray,
+    x_next: np.ndarray,
+    jac: np.ndarray,
+    force: np.ndarray,
+    force_jac: np.ndarray,
+) -> None:
+    """Knot k of :meth:`Robot.trajectory_derivatives` from its ABA and centroidal derivatives.
+
+    Eq. (2) and its Jacobian into ``x_next[k]``, ``jac[k]`` (:func:`_euler_step_kernel`),
+    the ankle force into ``force[k]``, ``force_jac[k]`` (:func:`_force_kernel`),
+    then knot k+1's ``q, v, tau, w`` (:func:`_torque_terms_kernel`) for the next
+    Pinocchio calls: one compiled call a knot. ``xs`` (N, nx), ``us`` (N, nu),
+    ``push`` (N, 2); the rest as in those kernels.
+    """
+    _euler_step_kernel(xs[k], a, a_q, a_v, minv, w, h, jac_a, x_next[k], jac[k])
+    _force_kernel(h_q, h_v, h_a, jac_a, hdot, push[k, 0], weight, force[k], force_jac[k])
+    if k + 1 < xs.shape[0]:
+        _torque_terms_kernel(
+            xs[k + 1],
+            us[k + 1],
+            push[k + 1, 0],
+            push[k + 1, 1],
+            chain,
+            link,
+            math.inf,
+            q,
+            v,
+            tau,
+            w,
+        )
 
 
 @numba.njit(cache=True)
