@@ -35,8 +35,14 @@ __all__ = ["optimal_trajectory"]
 
 log = logging.getLogger(__name__)
 
-_INIT_TOL = 1e-4
-"""Violation [state and torque units] at which the initializer hands over to the DDP."""
+_INIT_TOL = 3e-3
+"""Violation [state and torque units] at which the initializer hands over to the DDP.
+
+The DDP's rollouts meet the dynamics exactly and its augmented Lagrangian the
+limits, so it needs a good start, not a feasible one: from 3e-3 instead of 1e-4
+the SQP stops five iterations earlier on the 42 N head push (cold solve 638 ->
+490 ms), and the optima of the 50, 55, -38 N head pushes and of the library's
+margin problems (47, -35 N, an instantaneous push) are the same."""
 _INIT_RTOL = 1e-3
 """Relative cost decrease per SQP step below which the initializer hands over.
 
