@@ -1054,6 +1054,14 @@ def _check_chain(model: pin.Model, where: str) -> None:
                 f"{where}: joint '{name}' must be revolute about -y (positive leans back)."
             )
         placement = model.jointPlacements[j]
+        if j == 1 and (
+            np.abs(placement.rotation - np.eye(3)).max() > 1e-9
+            or abs(placement.translation[1]) > 1e-9
+        ):
+            # The planar kernels (push, centre of mass) take the ankle's frame as the world's.
+            raise RobotModelError(
+                f"{where}: joint '{name}' must sit unrotated in the sagittal plane (y = 0)."
+            )
         if j > 1 and (
             np.abs(placement.rotation - np.eye(3)).max() > 1e-9
             or np.abs(placement.translation[:2]).max() > 1e-9

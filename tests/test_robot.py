@@ -279,6 +279,8 @@ def test_malformed_urdf(tmp_path):
         ),
         ('<origin xyz="0 0 0.653"', '<origin xyz="0.1 0 0.653"', "head"),
         ('lower="-0.52" upper="0.79"', 'lower="0.1" upper="0.79"', "limits"),
+        ('<origin xyz="0 0 0" rpy="0 0 0"/>', '<origin xyz="0 0 0" rpy="0 0.2 0"/>', "unrotated"),
+        ('<origin xyz="0 0 0" rpy="0 0 0"/>', '<origin xyz="0 0.1 0" rpy="0 0 0"/>', "sagittal"),
     ],
 )
 def test_urdf_not_the_expected_chain(tmp_path, old, new, match):
