@@ -830,11 +830,12 @@ class Robot:
     ) -> TrajectoryDerivatives:
         """:meth:`step_derivatives` and :meth:`ankle_force_derivatives` at N points.
 
-        One ABA-derivative and one centroidal-derivative evaluation per knot, and
-        around them the compiled kernels of :meth:`step_derivatives` and
-        :meth:`ankle_force_derivatives` (the push's terms, the chain rule through
-        ``M^-1``, eq. 2), writing into the outputs. The Jacobians w.r.t. p and r
-        are left out of the result.
+        One ABA-derivative evaluation per knot and one compiled call around it (the
+        push's terms, the chain rule through ``M^-1``, eq. 2, and the ankle force
+        with the centre of mass's kinematics in closed form, as the filters'
+        :meth:`_force_fast`; it equals :meth:`ankle_force_derivatives`, which
+        uses Pinocchio's centroidal derivatives, to about 1e-13), writing into the
+        outputs. The Jacobians w.r.t. p and r are left out of the result.
 
         Args:
             xs: (N, nx) states. us: (N, nu) torques [N m]. push: (N, 2) ``(p, r)``.
@@ -872,7 +873,6 @@ class Robot:
         )
         for k in range(N):
             a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-            _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, ddq)
             _trajectory_knot_kernel(
                 k,
                 xs,
@@ -882,10 +882,7 @@ class Robot:
                 a_q,
                 a_v,
                 minv,
-                h_q,
-                h_v,
-                h_a,
-                data.dhg.linear,
+                self._segments,
                 chain,
                 link,
                 T,
@@ -1273,10 +1270,7 @@ def _trajectory_knot_kernel(
     a_q: np.ndarray,
     a_v: np.ndarray,
     minv: np.ndarray,
-    h_q: np.ndarray,
-    h_v: np.ndarray,
-    h_a: np.ndarray,
-    hdot: np.ndarray,
+    segments: np.ndarray,
     chain: np.ndarray,
     link: int,
     h: float,
@@ -1291,16 +1285,19 @@ def _trajectory_knot_kernel(
     force: np.ndarray,
     force_jac: np.ndarray,
 ) -> None:
-    """Knot k of :meth:`Robot.trajectory_derivatives` from its ABA and centroidal derivatives.
+    """Knot k of :meth:`Robot.trajectory_derivatives` from its ABA derivatives.
 
     Eq. (2) and its Jacobian into ``x_next[k]``, ``jac[k]`` (:func:`_euler_step_kernel`),
-    the ankle force into ``force[k]``, ``force_jac[k]`` (:func:`_force_kernel`),
+    the ankle force into ``force[k]``, ``force_jac[k]`` (:func:`_com_force_kernel`,
+    the centre of mass's kinematics in closed form, ``segments`` as there),
     then knot k+1's ``q, v, tau, w`` (:func:`_torque_terms_kernel`) for the next
     Pinocchio calls: one compiled call a knot. ``xs`` (N, nx), ``us`` (N, nu),
     ``push`` (N, 2); the rest as in those kernels.
     """
     _euler_step_kernel(xs[k], a, a_q, a_v, minv, w, h, jac_a, x_next[k], jac[k])
-    _force_kernel(h_q, h_v, h_a, jac_a, hdot, push[k, 0], weight, force[k], force_jac[k])
+    _com_force_kernel(
+        q, v, a, segments, a_q, a_v, minv, w, push[k, 0], weight, jac_a, force[k], force_jac[k]
+    )
     if k + 1 < xs.shape[0]:
         _torque_terms_kernel(
             xs[k + 1],
@@ -1422,6 +1419,29 @@ def _force_kernel(
 
 
 @numba.njit(cache=True)
+def _momentum_rate(
+    q: np.ndarray, v: np.ndarray, a: np.ndarray, segments: np.ndarray
+) -> tuple[float, float]:
+    """``m a_com`` (x, z) [N] of the planar chain: ``sum_k (alpha_k J G_k - omega_k^2 G_k)``.
+
+    See :func:`_com_force_kernel` for the notation; ``q, v, a`` (nq,) the joints'
+    angles [rad], rates [rad/s] and accelerations [rad/s^2].
+    """
+    phi, omega, alpha = 0.0, 0.0, 0.0
+    fx, fz = 0.0, 0.0
+    for k in range(q.shape[0]):
+        phi += q[k]
+        omega += v[k]
+        alpha += a[k]
+        cos, sin = math.cos(phi), math.sin(phi)
+        gx = segments[k, 0] * cos - segments[k, 1] * sin
+        gz = segments[k, 0] * sin + segments[k, 1] * cos
+        fx += -alpha * gz - omega * omega * gx
+        fz += alpha * gx - omega * omega * gz
+    return fx, fz
+
+
+@numba.njit(cache=True)
 def _com_force_kernel(
     q: np.ndarray,
     v: np.ndarray,
@@ -1460,7 +1480,7 @@ def _com_force_kernel(
     _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
     h = np.zeros((2, 3 * n))  # [d/dq | d/dv | d/da] of m a_com, (x, z) rows
     phi, omega, alpha = 0.0, 0.0, 0.0
-    fx, fz = 0.0, 0.0
+    fx, fz = _momentum_rate(q, v, a, segments)
     for k in range(n):
         phi += q[k]
         omega += v[k]
@@ -1468,8 +1488,6 @@ def _com_force_kernel(
         cos, sin = math.cos(phi), math.sin(phi)
         gx = segments[k, 0] * cos - segments[k, 1] * sin
         gz = segments[k, 0] * sin + segments[k, 1] * cos
-        fx += -alpha * gz - omega * omega * gx
-        fz += alpha * gx - omega * omega * gz
         for j in range(k + 1):
             h[0, j] += -alpha * gx + omega * omega * gz
             h[1, j] += -alpha * gz - omega * omega * gx

@@ -51,10 +51,11 @@ fails, and falls after an accepted step.
 Cost: the linearisation and the cost terms are batched over the knots; the
 backward recursion, which is not, runs compiled by numba (``_backward_kernel``,
 with the knot QPs of small_qp.py), and so do the forward pass's per-knot
-feedback, Euler step, foot rows and projection (``_Step``), around its two
-Pinocchio calls a knot. ``python benchmarks/bench_trajopt.py`` at 300 knots:
-backward pass 2 ms, forward pass 5 ms (16 ms with the step in Python), the
-linearisation 6-7 ms, five times that with the second derivatives.
+feedback, Euler step, ankle force, foot rows and projection (``_Step``), around
+its one Pinocchio call (ABA) a knot. ``python benchmarks/bench_trajopt.py`` at
+300 knots: backward pass 2 ms, forward pass about 3 ms (16 ms with the step in
+Python), the linearisation about 2 ms, five times that with the second
+derivatives.
 """
 
 from __future__ import annotations
@@ -69,7 +70,12 @@ import numpy as np
 import pinocchio as pin
 
 from rt_balance.cost import lqr
-from rt_balance.robot import Equilibrium, _euler_state_kernel, _push_torque_kernel
+from rt_balance.robot import (
+    Equilibrium,
+    _euler_state_kernel,
+    _momentum_rate,
+    _push_torque_kernel,
+)
 from rt_balance.trajopt.problem import F_Z_MIN, Problem, Status, TrajectoryResult
 from rt_balance.trajopt.small_qp import law_kernel, qp_kernel
 
@@ -178,8 +184,9 @@ def lqr_guess(problem: Problem) -> np.ndarray:
 class _Step:
     """The discrete step of eq. (2), the ankle force and the foot rows at one knot.
 
-    The forward pass's inner loop: two Pinocchio calls (ABA, the centre of mass's
-    acceleration) between compiled kernels that do the rest in place, with no
+    The forward pass's inner loop: one Pinocchio call (ABA) between compiled
+    kernels that do the rest in place (the centre of mass's acceleration in
+    closed form, as :meth:`Robot.trajectory_derivatives`), with no
     input checks (the rollout's states are checked once, after the loop, and the
     push by :meth:`Problem.build`). ``consts`` packs the scalars the kernels
     need: T [s], m [kg], m g [N], the ankle height h [m], the toe and heel [m]
@@ -190,7 +197,7 @@ class _Step:
         robot = problem.robot
         self.model, self.data, self.nq = robot.model, robot.data, robot.nq
         self.chain, self.link = robot._chain, robot.push_link
-        self.mass = robot.total_mass
+        self.segments = robot._segments
         self.consts = np.array(
             [
                 robot.T,
@@ -226,8 +233,7 @@ class _Step:
         nq = self.nq
         q, v = x[:nq], x[nq:]
         a = pin.aba(self.model, self.data, q, v, tau)
-        pin.centerOfMass(self.model, self.data, q, v, a)
-        return _advance_kernel(x, a, self.data.acom[0], p, u, self.consts, x_next, f)
+        return _advance_kernel(x, a, p, u, self.segments, self.consts, x_next, f)
 
     def project(
         self,
@@ -846,21 +852,25 @@ def _command_kernel(
 def _advance_kernel(
     x: np.ndarray,
     a: np.ndarray,
-    acom: np.ndarray,
     p: float,
     u: np.ndarray,
+    segments: np.ndarray,
     consts: np.ndarray,
     x_next: np.ndarray,
     f: np.ndarray,
 ) -> float:
     """:meth:`_Step.__call__` after ABA: eq. (2) into x_next, the ankle force into f.
 
-    ``f = (m a_com,x - p, m a_com,z + m g)`` [N] from the centre of mass's
-    acceleration ``acom`` (3,) [m/s^2]; returns the worst foot row plus its margin.
+    ``f = (m a_com,x - p, m a_com,z + m g)`` [N], the rate of the linear momentum
+    ``m a_com`` in closed form from the accelerations ``a`` (nv,) [rad/s^2]
+    (:func:`rt_balance.robot._momentum_rate`, ``segments`` (nq, 2) [kg m] as
+    there); returns the worst foot row plus its margin.
     """
     _euler_state_kernel(x, a, consts[0], x_next)
-    fx = consts[1] * acom[0] - p
-    fz = consts[1] * acom[2] + consts[2]
+    n = a.shape[0]
+    fx, fz = _momentum_rate(x[:n], x[n:], a, segments)
+    fx -= p
+    fz += consts[2]
     f[0], f[1] = fx, fz
     moment = u[0] - consts[3] * fx
     return max(moment - consts[4] * fz, consts[5] * fz - moment, consts[7] - fz) + consts[6]
