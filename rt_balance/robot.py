@@ -1427,18 +1427,36 @@ def _momentum_rate(
     See :func:`_com_force_kernel` for the notation; ``q, v, a`` (nq,) the joints'
     angles [rad], rates [rad/s] and accelerations [rad/s^2].
     """
-    phi, omega, alpha = 0.0, 0.0, 0.0
+    omega, alpha, gx, gz = _world_segments(q, v, a, segments)
     fx, fz = 0.0, 0.0
     for k in range(q.shape[0]):
-        phi += q[k]
-        omega += v[k]
-        alpha += a[k]
-        cos, sin = math.cos(phi), math.sin(phi)
-        gx = segments[k, 0] * cos - segments[k, 1] * sin
-        gz = segments[k, 0] * sin + segments[k, 1] * cos
-        fx += -alpha * gz - omega * omega * gx
-        fz += alpha * gx - omega * omega * gz
+        fx += -alpha[k] * gz[k] - omega[k] * omega[k] * gx[k]
+        fz += alpha[k] * gx[k] - omega[k] * omega[k] * gz[k]
     return fx, fz
+
+
+@numba.njit(cache=True)
+def _world_segments(
+    q: np.ndarray, v: np.ndarray, a: np.ndarray, segments: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each link's absolute rate ``omega_k``, acceleration ``alpha_k`` and ``G_k`` (x, z).
+
+    Sums over the joints up to k of ``v``, ``a``; ``G_k = R(phi_k) D_k`` the
+    mass-weighted segment ``segments[k]`` [kg m] turned by the absolute angle.
+    Each output (nq,).
+    """
+    n = q.shape[0]
+    omega, alpha, gx, gz = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    phi, w, acc = 0.0, 0.0, 0.0
+    for k in range(n):
+        phi += q[k]
+        w += v[k]
+        acc += a[k]
+        cos, sin = math.cos(phi), math.sin(phi)
+        omega[k], alpha[k] = w, acc
+        gx[k] = segments[k, 0] * cos - segments[k, 1] * sin
+        gz[k] = segments[k, 0] * sin + segments[k, 1] * cos
+    return omega, alpha, gx, gz
 
 
 @numba.njit(cache=True)
@@ -1479,15 +1497,10 @@ def _com_force_kernel(
     n, width = jac_a.shape
     _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
     h = np.zeros((2, 3 * n))  # [d/dq | d/dv | d/da] of m a_com, (x, z) rows
-    phi, omega, alpha = 0.0, 0.0, 0.0
     fx, fz = _momentum_rate(q, v, a, segments)
+    omegas, alphas, gxs, gzs = _world_segments(q, v, a, segments)
     for k in range(n):
-        phi += q[k]
-        omega += v[k]
-        alpha += a[k]
-        cos, sin = math.cos(phi), math.sin(phi)
-        gx = segments[k, 0] * cos - segments[k, 1] * sin
-        gz = segments[k, 0] * sin + segments[k, 1] * cos
+        omega, alpha, gx, gz = omegas[k], alphas[k], gxs[k], gzs[k]
         for j in range(k + 1):
             h[0, j] += -alpha * gx + omega * omega * gz
             h[1, j] += -alpha * gz - omega * omega * gx
