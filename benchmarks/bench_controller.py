@@ -1,27 +1,45 @@
 """Controller step timing over >= 10^4 steps: EKF, lookup, feedback, QP; then with recording.
 
-Run: ``python benchmarks/bench_controller.py [--steps N] [--library PATH] [--estimator ekf]``.
+Run: ``python benchmarks/bench_controller.py [--steps N] [--library PATH]
+[--estimator ekf] [--model three_link_human] [--push P]``.
 
 The estimator is the controller's default IMM (``PushImm``), or with
 ``--estimator ekf`` the paper's single EKF; its row is named "EKF step" either way.
+The paper's EKF falls at the onset of the 42 N push in every episode (after
+about 20 steps, see the README), so its rows time mostly onsets and falls:
+proxsuite set up again after each reset, fallback projections at the fall.
 
-The controller runs closed loop on the simulated robot under the paper's 42 N
-constant head push, in episodes of 500 steps (restarted at a fall), so the
-steps timed are the ones the controller really meets: transients, active
-limits, settled standing. Only the controller's own work is timed (and, in the
-second run, the recorder's ``log_step``); the simulator is not. Beside the wall
-time, the thread's CPU time of each step is reported: on a shared machine the
-wall-time p99 measures the other jobs' time slices as much as the step. The
-step less its EKF is reported too (the EKF has its own benchmark and budget).
-Both runs sit inside :func:`rt_balance.loop.quiet_gc`, as the loop's do; the
-garbage collections that still ran while timing are counted, with their
-longest pause.
+The controller runs closed loop on the simulated robot under a constant head
+push (the paper's 42 N; 20 N on the three-link model, the push of its
+section's timing runs in :mod:`rt_balance.three_link`), in episodes of 500
+steps (restarted at a fall), so the steps timed are the ones the controller
+really meets: transients, active limits, settled standing. Only the
+controller's own work is timed (and, in the second run, the recorder's
+``log_step``), after 200 untimed warm-up steps; the simulator is not. Beside
+the wall time, the thread's CPU time of each step is reported: on a shared
+machine the wall-time p99 measures the other jobs' time slices as much as the
+step. The step less its EKF is reported too (the EKF has its own benchmark
+and budget). Both runs sit inside :func:`rt_balance.loop.quiet_gc`, as the
+loop's do; the garbage collections that still ran while timing are counted,
+with their longest pause.
+
+``--model`` takes a bundled robot as ``rt-balance run --model`` does. Its
+library: ``--library``, else the default library ``rt-balance run`` loads,
+else (three-link model) the one of the report's three-link section
+(:func:`rt_balance.three_link.three_link_library`), else a small stand-in
+built here in seconds: the optimal constant head pushes from rest every 10 N
+from -20 to 40 N (:func:`rt_balance.squat.squat_trajectories`), each region
+reaching half-way to its neighbours. The step's cost hardly depends on the
+library's size (one row of blends is searched), but the table says which
+library it timed.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import itertools
+import logging
 import os
 import tempfile
 import time
@@ -31,12 +49,17 @@ import numpy as np
 from _timing import table
 
 import rt_balance as rb
+from rt_balance import three_link
 from rt_balance.controllers import BalanceController
 from rt_balance.estimator import Ekf
 from rt_balance.library.store import TrajectoryLibrary, existing_default
 from rt_balance.loop import quiet_gc
 from rt_balance.plant import PushProfile, SimulatedRobot
 from rt_balance.recording import Recording
+from rt_balance.robot import bundled_urdf
+
+WARMUP = 200
+"""Closed-loop steps run before the timed ones."""
 
 
 def _timed(obj: object, name: str, sink: list[float]) -> None:
@@ -53,12 +76,17 @@ def _timed(obj: object, name: str, sink: list[float]) -> None:
 
 
 def bench(
-    robot: rb.Robot, library: TrajectoryLibrary, steps: int, record: Path | None, estimator: str
+    robot: rb.Robot,
+    library: TrajectoryLibrary,
+    steps: int,
+    record: Path | None,
+    estimator: str,
+    push: float,
 ) -> dict[str, np.ndarray]:
     """Times [s] of every step (and of its parts) over ``steps`` closed-loop steps.
 
     ``estimator``: "imm" (the controller's default, :class:`PushImm`) or "ekf"
-    (the paper's single :class:`Ekf`).
+    (the paper's single :class:`Ekf`); ``push``: the constant head push [N].
     """
     est = Ekf(robot) if estimator == "ekf" else None
     ctrl = BalanceController(robot, library, estimator=est)
@@ -66,6 +94,10 @@ def bench(
     _timed(ctrl.estimator, "step", parts["EKF step"])
     _timed(library, "lookup", parts["library lookup"])
     _timed(ctrl.qp, "solve", parts["torque QP"])
+    # Warm-up, untimed: numba compiles (or loads) its kernels at their first call.
+    _closed_loop(robot, ctrl, None, np.empty(WARMUP), np.empty(WARMUP), push)
+    for sink in parts.values():
+        sink.clear()
     rec = Recording(robot, record, info="benchmark") if record is not None else None
     times = np.empty(steps)
     cpu = np.empty(steps)
@@ -80,7 +112,7 @@ def bench(
 
     with quiet_gc():
         gc.callbacks.append(gc_pause)
-        _closed_loop(robot, ctrl, rec, times, cpu)
+        _closed_loop(robot, ctrl, rec, times, cpu, push)
         gc.callbacks.remove(gc_pause)
     if rec is not None:
         rec.close()
@@ -97,13 +129,14 @@ def _closed_loop(
     rec: Recording | None,
     times: np.ndarray,
     cpu: np.ndarray,
+    push: float,
 ) -> None:
-    """Fill times and cpu [s] (steps,) with episodes of the 42 N head push."""
+    """Fill times and cpu [s] (steps,) with episodes of the constant head push [N]."""
     steps = times.size
     k = 0
     seed = 0
     while k < steps:
-        sim = SimulatedRobot(robot, PushProfile.constant(42.0, robot.head), seed=seed)
+        sim = SimulatedRobot(robot, PushProfile.constant(push, robot.head), seed=seed)
         seed += 1
         ctrl.reset()
         z = sim.reset()
@@ -124,6 +157,53 @@ def _closed_loop(
                 break
 
 
+def stand_in_library(robot: rb.Robot) -> TrajectoryLibrary:
+    """Optimal constant head pushes from rest every 10 N from -20 to 40 N (feasible ones).
+
+    Regions reach half-way to the neighbouring pushes (the outer ones 10 N
+    beyond); every trajectory is the constant kind, so the library blends.
+    """
+    from rt_balance.squat import squat_trajectories
+
+    solved = [
+        (p, res)
+        for p, res in squat_trajectories(robot, tuple(range(-20, 41, 10)))
+        if res.status.value == "feasible"
+    ]
+    pushes = np.array([p for p, _ in solved])
+    edges = np.concatenate(
+        ([pushes[0] - 10.0], 0.5 * (pushes[1:] + pushes[:-1]), [pushes[-1] + 10.0])
+    )
+    head = robot.head
+    return TrajectoryLibrary.from_trajectories(
+        robot,
+        [(res.xs, res.us, res.K) for _, res in solved],
+        np.array([(p, head) for p in pushes]),
+        np.array([(lo, hi, 0.0, head) for lo, hi in itertools.pairwise(edges)]),
+    )
+
+
+def load_library(robot: rb.Robot, model: str, path: str | None) -> tuple[TrajectoryLibrary, str]:
+    """The library to time for ``model`` (see the module docstring) and where it came from."""
+    if path is not None:
+        return TrajectoryLibrary.load(path, robot), path
+    found = existing_default(robot)
+    if found is not None:
+        return TrajectoryLibrary.load(found, robot), str(found)
+    if model == three_link.MODEL:
+        library, found = three_link.three_link_library(robot, build=False)
+        if library is not None:
+            return library, str(found)
+        t0 = time.perf_counter()
+        library = stand_in_library(robot)
+        return library, f"a stand-in built here in {time.perf_counter() - t0:.1f} s"
+    # TrajectoryLibrary.default would build one: about an hour here
+    raise SystemExit(
+        "no default library for this model and these build settings: "
+        "run 'rt-balance library build' or pass --library."
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10_000)
@@ -136,18 +216,25 @@ def main() -> None:
         default="imm",
         help="the controller's default IMM, or the paper's single EKF",
     )
+    parser.add_argument(
+        "--model",
+        default="two_link",
+        help="a bundled robot, as for 'rt-balance run' (default two_link, the paper's)",
+    )
+    parser.add_argument(
+        "--push", type=float, help="head push [N] (default 42; 20 on the three-link model)"
+    )
     args = parser.parse_args()
-    robot = rb.Robot.paper()
-    path = args.library or existing_default(robot)
-    if path is None:  # TrajectoryLibrary.default would build one: about an hour here
-        parser.error(
-            "no default library for this model and these build settings: "
-            "run 'rt-balance library build' or pass --library."
-        )
-    library = TrajectoryLibrary.load(path, robot)
-    plain = bench(robot, library, args.steps, None, args.estimator)
+    # The paper's EKF falls at the onset of every episode and says so each time.
+    logging.getLogger("rt_balance").setLevel(logging.ERROR)
+    robot = rb.Robot.from_urdf(bundled_urdf(args.model))
+    push = args.push
+    if push is None:
+        push = three_link.ThreeLinkConfig().timing_push if args.model == three_link.MODEL else 42.0
+    library, source = load_library(robot, args.model, args.library)
+    plain = bench(robot, library, args.steps, None, args.estimator, push)
     with tempfile.TemporaryDirectory() as tmp:
-        recorded = bench(robot, library, args.steps, Path(tmp) / "bench.rrd", args.estimator)
+        recorded = bench(robot, library, args.steps, Path(tmp) / "bench.rrd", args.estimator, push)
     rows = [
         ("EKF step", plain["EKF step"]),
         ("library lookup", plain["library lookup"]),
@@ -165,7 +252,8 @@ def main() -> None:
         "controller step + recording, CPU time": "p99 <= 2000 us",
     }
     print(
-        f"library: {library.size} trajectories; estimator {args.estimator}; "
+        f"model {args.model}; library: {library.size} trajectories ({source}); "
+        f"estimator {args.estimator}; head push {push:g} N; "
         f"load average {os.getloadavg()[0]:.2f}"
     )
     print(table(rows, unit="us", goals=goals))
@@ -173,6 +261,7 @@ def main() -> None:
         pauses = run["gc"]
         longest = f", longest {pauses.max() * 1e6:.0f} us" if pauses.size else ""
         print(f"garbage collections while timing ({name}): {pauses.size}{longest}")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
