@@ -35,7 +35,7 @@ import rt_balance as rb
 from rt_balance.controllers import BalanceController
 from rt_balance.library.store import TrajectoryLibrary, existing_default
 from rt_balance.plant import PushProfile, SimulatedRobot
-from rt_balance.torque_qp import TorqueQP, _end_of_step, _linearise
+from rt_balance.torque_qp import TorqueQP, _Linearisation
 
 Call = tuple[np.ndarray, np.ndarray, float, float, np.ndarray, np.ndarray | None]
 
@@ -108,6 +108,7 @@ def main() -> None:
     counts = []
     for name, calls in workloads:
         qp = TorqueQP(robot)
+        lin = _Linearisation(robot)
         times = measure(replay(lambda c, qp=qp: qp.solve(*c), calls), solves, warmup)
         rows.append((f"TorqueQP.solve, {name}", times))
         counts.append(
@@ -117,7 +118,7 @@ def main() -> None:
         rows.append(
             (
                 "  of which the linearisation",
-                measure(replay(lambda c: linearise(robot, c), calls), solves),
+                measure(replay(lambda c, lin=lin: linearise(lin, c), calls), solves),
             )
         )
     print(f"load average {os.getloadavg()[0]:.2f}")
@@ -125,12 +126,13 @@ def main() -> None:
     print("\n".join(counts))
 
 
-def linearise(robot: rb.Robot, call: Call) -> object:
+def linearise(lin: _Linearisation, call: Call) -> None:
     """The linearisation ``TorqueQP.solve`` makes for ``call``: at x_hat and at the step's end."""
+    robot = lin.robot
     _, x, p, r, u_prev, _ = call
     prev = np.clip(u_prev, -robot.u_max, robot.u_max)
     r = min(max(r, 0.0), robot.head)
-    return _end_of_step(robot, x, prev, p, r, _linearise(robot, x, prev, p, r))
+    lin.at(np.array(x, dtype=float), prev, float(p), float(r), end=True)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -254,6 +255,7 @@ class Recording:
         self._closed = False
         self._active_names = self._series["qp/active"]
         self._r_max = float(robot.lengths[robot.push_link])
+        self._head = robot.head
         self._queue: list[tuple[str, Callable[[], rr.ComponentColumnList]]] = []
         self._indexes: list[rr.TimeColumn] = []
 
@@ -333,19 +335,29 @@ class Recording:
             return math.nan
 
     def _figure(self, i: int, x: np.ndarray, p: float, r: float) -> None:
-        """Stick figure (joints and head, x-z plane at y = 0) and the push arrow of row i."""
+        """Stick figure (joints and head, x-z plane at y = 0) and the push arrow of row i.
+
+        The points of :meth:`Robot.points` and :meth:`Robot.push_point` from one
+        forward kinematics pass (those two make one each, and the centres of mass).
+        """
         robot = self.robot
         nq = robot.nq
         q = x[:nq] if math.isfinite(float(x[:nq].sum())) else np.zeros(nq)
-        pts = robot.points(q)
+        pin.forwardKinematics(robot.model, robot.data, np.asarray(q, dtype=float))
+        frames = robot.data.oMi
         body = self._buf["body"][i].reshape(nq + 1, 3)
-        for j, name in enumerate((*robot.joint_names, "head")):
-            body[j] = (pts[name][0], 0.0, pts[name][1])
+        for j in range(nq):
+            joint = frames[j + 1].translation
+            body[j] = (joint[0], 0.0, joint[2])
+        top = frames[nq]
+        head = top.translation + top.rotation[:, 2] * self._head
+        body[nq] = (head[0], 0.0, head[2])
         p = p if math.isfinite(p) else 0.0
         r = min(max(r, 0.0), self._r_max) if math.isfinite(r) else self._r_max
-        c = robot.push_point(q, r)
+        pushed = frames[robot.push_link + 1]
+        c = pushed.translation + r * pushed.rotation[:, 2]
         length = PUSH_ARROW_SCALE * p
-        self._buf["arrow"][i] = (c[0] - length, 0.0, c[1], length, 0.0, 0.0)
+        self._buf["arrow"][i] = (c[0] - length, 0.0, c[2], length, 0.0, 0.0)
 
     def _queue_chunk(self) -> None:
         """Move the buffered rows to the send queue (sending what is still queued first)."""

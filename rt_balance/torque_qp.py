@@ -59,7 +59,10 @@ and centroidal dynamics derivatives, at the estimate and at the end of the
 step) and the glue around them. The glue, the rows, the checks and the closed
 form run in numba kernels: for a handful of torques each NumPy operation or
 list comprehension costs its Python overhead rather than its arithmetic, and a
-solve made dozens of them.
+solve made dozens of them. The linearisation fills preallocated arrays
+(:class:`_Linearisation`: four Pinocchio calls, four compiled ones) and the
+rows are built into the QP's own; the names of the active limits are kept per
+set of limits.
 """
 
 from __future__ import annotations
@@ -70,14 +73,13 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numba
 import numpy as np
 import pinocchio as pin
 import proxsuite
 
-from rt_balance.robot import Foot, Robot, _euler_state_kernel
+from rt_balance.robot import Foot, Robot, _euler_state_kernel, _torque_terms_kernel
 from rt_balance.trajopt.problem import F_Z_MIN
 
 __all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "joint_rows", "limit_names"]
@@ -149,9 +151,10 @@ def foot_rows(
     Raises:
         ValueError: A shape, a non-finite value or a push off the link.
     """
+    lin = _Linearisation(robot)
     prev = np.array(u_prev, dtype=float)
-    lin = _linearise(robot, np.array(x, dtype=float), prev, float(p), float(r))
-    return _foot_arrays(robot, lin.f, lin.du, prev, cop_margin, f_offset)
+    lin.at(np.array(x, dtype=float), prev, float(p), float(r), end=False)
+    return _foot_arrays(robot, lin.f0, lin.du0, prev, cop_margin, f_offset)
 
 
 def foot_rows_end(
@@ -176,11 +179,10 @@ def foot_rows_end(
     Raises:
         ValueError: A shape, a non-finite value or a push off the link.
     """
+    lin = _Linearisation(robot)
     prev = np.array(u_prev, dtype=float)
-    x = np.array(x, dtype=float)
-    lin = _linearise(robot, x, prev, float(p), float(r))
-    f, du = _end_of_step(robot, x, prev, float(p), float(r), lin)
-    return _foot_arrays(robot, f, du, prev, cop_margin, f_offset)
+    lin.at(np.array(x, dtype=float), prev, float(p), float(r), end=True)
+    return _foot_arrays(robot, lin.f1, lin.du1, prev, cop_margin, f_offset)
 
 
 def _foot_arrays(
@@ -204,94 +206,87 @@ def _foot_constants(foot: Foot, cop_margin: float) -> np.ndarray:
     return np.array([foot.ankle_height, foot.toe - cop_margin, foot.heel + cop_margin, F_Z_MIN])
 
 
-class _Linearisation(NamedTuple):
-    """The ankle force and the accelerations at a state, affine in u.
+class _Linearisation:
+    """The ankle force and the accelerations, affine in u, at a state and at the step's end.
+
+    Preallocated arrays, filled by :meth:`at` (one solve's four Pinocchio calls
+    and four compiled calls, no NumPy array of its own made). After ``at(x,
+    u_prev, p, r, end)``:
 
     Attributes:
-        f: (2,) ankle force (f_x, f_z) [N] at the state with ``u_prev`` applied.
-        du: (2, nu) its slope df/du [N per N m], ``m J_com M^-1`` (rows x, z).
-        a: (nv,) joint accelerations [rad/s^2] with ``u_prev`` applied.
-        minv: (nv, nu) their slope ``M^-1``.
-    """
+        f0: (2,) ankle force (f_x, f_z) [N] at x with ``u_prev`` applied.
+        du0: (2, nu) its slope df/du [N per N m], ``m J_com M^-1`` (rows x, z).
+        a0: (nv,) joint accelerations [rad/s^2] at x with ``u_prev`` applied.
+        minv0: (nv, nu) their slope ``M^-1``.
+        f1, du1: (2,), (2, nu) the ankle force at the end of the step,
+            ``x1 = f(x, u_prev)`` of eq. (2), and its total derivative in u,
+            ``df/dq dq1/du + df/dv dv1/du + df/du`` with ``dv1/du = T M^-1``
+            and ``dq1/du = T^2 M^-1`` of the semi-implicit Euler step (what
+            :meth:`Robot.ankle_force_derivatives` at x1 chained with
+            :meth:`Robot.step_derivatives` at x give). Only with ``end``.
 
-    f: np.ndarray
-    du: np.ndarray
-    a: np.ndarray
-    minv: np.ndarray
-
-
-def _linearise(
-    robot: Robot, x: np.ndarray, u_prev: np.ndarray, p: float, r: float
-) -> _Linearisation:
-    """The ankle force and the accelerations at ``(x, u_prev, p, r)``, affine in u.
-
-    What :meth:`Robot.ankle_force_derivatives` gives for ``f``, ``du``, ``a``
-    and ``minv``, from the same Pinocchio calls (ABA derivatives, then the
-    centroidal dynamics derivatives at those accelerations) without the
-    Jacobians in x, p and r that the rows do not use.
+    The force and its slope are what :meth:`Robot.ankle_force_derivatives`
+    gives, from the same Pinocchio calls (ABA derivatives, then the centroidal
+    dynamics derivatives at those accelerations) without the Jacobians in x, p
+    and r that the rows do not use.
 
     Args:
-        robot: The model. x: (nx,) state. u_prev: (nu,) torque [N m].
-        p, r: Push [N] and its location on the pushed link [m].
-
-    Raises:
-        ValueError: A shape, a non-finite value or a push off the link.
+        robot: The model.
     """
-    nq, nx = robot.nq, robot.nx
-    if x.shape != (nx,) or u_prev.shape != (robot.nu,):
-        raise ValueError(f"state must have shape ({nx},) and control ({robot.nu},).")
-    if not math.isfinite(sum(x.tolist())):
-        raise ValueError("state is not finite.")
-    robot.check_push(p, r)
-    model, data = robot.model, robot.data
-    q, v = x[:nq], x[nq:]
-    tau = robot._push_torque(q, p, r)
-    tau += u_prev
-    minv = pin.computeABADerivatives(model, data, q, v, tau)[2].copy()
-    a = data.ddq.copy()
-    _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)
-    f, du = np.empty(2), np.empty((2, robot.nu))
-    weight = robot.total_mass * robot.g
-    _force_kernel(h_q, h_v, h_a, minv, minv, 0.0, data.dhg.linear, p, weight, f, du)
-    return _Linearisation(f, du, a, minv)
 
+    def __init__(self, robot: Robot) -> None:
+        nq, nu = robot.nq, robot.nu
+        self.robot = robot
+        self._model, self._data = robot.model, robot.data
+        self._chain, self._k, self._r_limit = robot._chain, robot.push_link, robot._r_limit
+        self._nx, self._nu = robot.nx, nu
+        self._T = robot.T
+        self._weight = robot.total_mass * robot.g
+        self._q, self._v, self._tau = np.empty(nq), np.empty(nq), np.empty(nq)
+        self._w = np.empty((nq, nq + 2))
+        self._x1, self._a1 = np.empty(robot.nx), np.empty(nq)
+        self._da = np.empty((nq, nu))
+        self.f0, self.du0 = np.empty(2), np.empty((2, nu))
+        self.a0, self.minv0 = np.empty(nq), np.empty((nq, nu))
+        self.f1, self.du1 = np.empty(2), np.empty((2, nu))
 
-def _end_of_step(
-    robot: Robot, x: np.ndarray, u_prev: np.ndarray, p: float, r: float, lin: _Linearisation
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ankle force (2,) [N] at ``x1 = f(x, u_prev)`` and its total derivative (2, nu) in u.
+    def at(self, x: np.ndarray, u_prev: np.ndarray, p: float, r: float, end: bool) -> None:
+        """Fill the attributes at ``(x, u_prev, p, r)`` (the ``_1`` ones only with ``end``).
 
-    What :meth:`Robot.ankle_force_derivatives` at x1 chained with
-    :meth:`Robot.step_derivatives` at x give for :func:`foot_rows_end`:
-    ``df/dq dq1/du + df/dv dv1/du + df/du`` with ``dv1/du = T M^-1`` and
-    ``dq1/du = T^2 M^-1`` of the semi-implicit Euler step, the accelerations
-    ``a`` and ``M^-1`` at x taken from ``lin`` (:func:`_linearise` at the
-    same point).
+        Args:
+            x: (nx,) state. u_prev: (nu,) torque [N m], finite. p, r: Push [N]
+                and its location on the pushed link [m], Python floats.
+            end: Linearise at the end of the step too.
 
-    Args:
-        robot, x, u_prev, p, r: As :func:`_linearise`. lin: Its result at this point.
-
-    Raises:
-        ValueError: The state at the end of the step is not finite.
-    """
-    nq, T = robot.nq, robot.T
-    x1 = np.empty(robot.nx)
-    _euler_state_kernel(x, lin.a, T, x1)
-    if not math.isfinite(sum(x1.tolist())):
-        raise ValueError("the state at the end of the step is not finite.")
-    model, data = robot.model, robot.data
-    q, v = x1[:nq], x1[nq:]
-    tau, w = robot._push_terms(q, p, r)
-    tau += u_prev
-    a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-    da = np.empty((nq, robot.nu))
-    _end_accel_kernel(a_q, a_v, minv, w, lin.minv, T, da)
-    a = data.ddq.copy()
-    _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, a)
-    f, du = np.empty(2), np.empty((2, robot.nu))
-    weight = robot.total_mass * robot.g
-    _force_kernel(h_q, h_v, h_a, da, lin.minv, T, data.dhg.linear, p, weight, f, du)
-    return f, du
+        Raises:
+            ValueError: A shape, a non-finite value, a push off the link, or
+                (with ``end``) a state at the end of the step that is not finite.
+        """
+        nx = self._nx
+        if x.shape != (nx,) or u_prev.shape != (self._nu,):
+            raise ValueError(f"state must have shape ({nx},) and control ({self._nu},).")
+        model, data = self._model, self._data
+        q, v, tau, w = self._q, self._v, self._tau, self._w
+        chain, k, r_limit = self._chain, self._k, self._r_limit
+        if not _torque_terms_kernel(x, u_prev, p, r, chain, k, r_limit, q, v, tau, w):
+            raise ValueError("state, control or push not finite, or the push is off the link.")
+        minv = pin.computeABADerivatives(model, data, q, v, tau)[2]
+        np.copyto(self.a0, data.ddq)
+        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, self.a0)
+        if not _start_kernel(
+            minv, h_q, h_v, h_a, data.dhg.linear, x, u_prev, self.a0, p, r, self._weight, self._T,
+            chain, k, r_limit, self.minv0, self.f0, self.du0, self._x1, q, v, tau, w, end,
+        ):  # fmt: skip
+            raise ValueError("the state at the end of the step is not finite.")
+        if not end:
+            return
+        a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
+        _end_accel_kernel(a_q, a_v, minv, w, self.minv0, self._T, data.ddq, self._da, self._a1)
+        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, self._a1)
+        _force_kernel(
+            h_q, h_v, h_a, self._da, self.minv0, self._T, data.dhg.linear, p, self._weight,
+            self.f1, self.du1,
+        )  # fmt: skip
 
 
 def _finite(v: object, n: int) -> np.ndarray | None:
@@ -425,6 +420,11 @@ class TorqueQP:
         self._stops = _stop_constants(robot, -1.0 if brake is None else brake, self.joint_margin)
         self._box = robot.u_max - self.tightening
         self._no_rows = (np.empty((0, nu)), np.empty(0))
+        self._lin = _Linearisation(robot)
+        self._named: dict[int, tuple[str, ...]] = {}  # active limits as bits -> their names
+        self._no_force = np.zeros(2)
+        # The rows of the latest solve (read by _finish, copied by _proxsuite).
+        self._A, self._b = np.empty((self._n_rows, nu)), np.empty(self._n_rows)
         self._qp = proxsuite.proxqp.dense.QP(nu, 0, nu + self._n_rows)
         self._qp.settings.eps_abs = 1e-9
         self._qp.settings.eps_rel = 0.0
@@ -490,24 +490,22 @@ class TorqueQP:
         bad = des is None
         if des is None:
             des = prev.copy()
+        lin = self._lin
         try:
             r_hat = min(max(float(r_hat), 0.0), self._r_max)
             # A copy of its own: contiguous and writable, the kernels' one type.
             x_hat = np.array(x_hat, dtype=float)
             p_hat = float(p_hat)
-            lin = _linearise(robot, x_hat, prev, p_hat, r_hat)
-            f0, f1, du1 = lin.f, lin.f, lin.du
-            if self.end_rows:
-                f1, du1 = _end_of_step(robot, x_hat, prev, p_hat, r_hat, lin)
+            lin.at(x_hat, prev, p_hat, r_hat, self.end_rows)
             measured = None if f_measured is None else _finite(f_measured, 2)
-            if measured is not None:
-                f0, f1 = measured, f1 + (measured - lin.f)
         except (ValueError, TypeError):
             return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
-        A, b = np.empty((self._n_rows, nu)), np.empty(self._n_rows)
+        f1, du1 = (lin.f1, lin.du1) if self.end_rows else (lin.f0, lin.du0)
+        A, b = self._A, self._b
         t = self.tightening
-        where = _rows_kernel(
-            f0, lin.du, f1, du1, prev, self._foot, x_hat, lin.a, lin.minv, self._stops,
+        where = _anchored_rows_kernel(
+            lin.f0, lin.du0, f1, du1, self._no_force if measured is None else measured,
+            measured is not None, prev, self._foot, x_hat, lin.a0, lin.minv0, self._stops,
             A, b, des, u_max, t,
         )  # fmt: skip
         if where == _BAD_ROWS:
@@ -627,13 +625,14 @@ class TorqueQP:
         tol = 10.0 * self.tightening + 1e-9
         if A is None or b is None:
             A, b = self._no_rows
-        active = np.empty(2 * u.size + b.size, dtype=np.bool_)
-        _settle(u, self._u_max, A, b, tol, active)
-        names = self.names
+        active = _settle(u, self._u_max, A, b, tol)
+        named = self._named.get(active)
+        if named is None:
+            named = tuple([name for i, name in enumerate(self.names) if active >> i & 1])
+            self._named[active] = named
         if fallback:
             self.fallbacks += 1
             log.debug("torque QP fell back (%s)", status)
-        named = tuple([names[i] for i in active.nonzero()[0].tolist()])
         return QpResult(u, status, fallback, named, time.perf_counter() - t0)
 
 
@@ -737,7 +736,9 @@ def _end_accel_kernel(
     w: np.ndarray,
     minv: np.ndarray,
     T: float,
+    ddq: np.ndarray,
     da: np.ndarray,
+    a1: np.ndarray,
 ) -> None:
     """``da`` (nv, nu): the total derivative in u of the accelerations at the step's end.
 
@@ -745,9 +746,12 @@ def _end_accel_kernel(
     ABA derivatives ``a_q``, ``a_v``, ``M1^-1`` at x1 (each (nv, nv)), the push's
     ``d tau/dq`` there (the first nq columns of ``w`` (nq, nq + 2) of
     :meth:`Robot._push_terms`) and ``dv1/du = T M^-1``, ``dq1/du = T^2 M^-1``
-    from ``minv`` (nv, nu) at the start.
+    from ``minv`` (nv, nu) at the start. ABA's accelerations ``ddq`` (nv,) at
+    x1 are copied into ``a1`` (the next Pinocchio call overwrites them).
     """
     n, nu = minv.shape
+    for i in range(n):
+        a1[i] = ddq[i]
     for i in range(n):
         for c in range(nu):
             acc = minv1[i, c]
@@ -757,6 +761,63 @@ def _end_accel_kernel(
                     push += minv1[i, j] * w[j, m]
                 acc += (a_q[i, m] + push) * (T * T * minv[m, c]) + a_v[i, m] * (T * minv[m, c])
             da[i, c] = acc
+
+
+@numba.njit(cache=True)
+def _start_kernel(
+    minv: np.ndarray,
+    h_q: np.ndarray,
+    h_v: np.ndarray,
+    h_a: np.ndarray,
+    hdot: np.ndarray,
+    x: np.ndarray,
+    u_prev: np.ndarray,
+    a: np.ndarray,
+    p: float,
+    r: float,
+    weight: float,
+    T: float,
+    chain: np.ndarray,
+    k: int,
+    r_limit: float,
+    minv0: np.ndarray,
+    f: np.ndarray,
+    du: np.ndarray,
+    x1: np.ndarray,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+    w: np.ndarray,
+    end: bool,
+) -> bool:
+    """The force at the estimate x (nx,), then (``end``) the torque terms at the step's end.
+
+    ``M^-1`` (nv, nv) (Pinocchio's, overwritten by its next call) into
+    ``minv0``; the ankle force ``f`` (2,) [N] and its slope ``du`` (2, nu)
+    (:func:`_force_kernel` with the state held, from the centroidal
+    derivatives ``h_q``, ``h_v``, ``h_a`` (6, nv) and ``hdot`` (3,) [N]);
+    with ``end``, ``x1 = f(x, u_prev)`` (eq. 2, from ABA's accelerations ``a``
+    (nv,)) and at x1 the ``q``, ``v``, ``tau`` (nq,), ``w`` (nq, nq + 2) of
+    :func:`rt_balance.robot._torque_terms_kernel`.
+
+    Returns:
+        False if x1 is not finite (its entries' sum), else True.
+    """
+    n = minv.shape[0]
+    for i in range(n):
+        for j in range(minv0.shape[1]):
+            minv0[i, j] = minv[i, j]
+    _force_kernel(h_q, h_v, h_a, minv0, minv0, 0.0, hdot, p, weight, f, du)
+    if not end:
+        return True
+    _euler_state_kernel(x, a, T, x1)
+    total = 0.0
+    for i in range(x1.shape[0]):
+        total += x1[i]
+    if not math.isfinite(total):
+        return False
+    _torque_terms_kernel(x1, u_prev, p, r, chain, k, r_limit, q, v, tau, w)
+    return True
 
 
 @numba.njit(cache=True)
@@ -898,6 +959,43 @@ def _rows_kernel(
 
 
 @numba.njit(cache=True)
+def _anchored_rows_kernel(
+    f0: np.ndarray,
+    du0: np.ndarray,
+    f1: np.ndarray,
+    du1: np.ndarray,
+    measured: np.ndarray,
+    anchored: bool,
+    u_prev: np.ndarray,
+    foot: np.ndarray,
+    x: np.ndarray,
+    a: np.ndarray,
+    minv: np.ndarray,
+    stops: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    u_des: np.ndarray,
+    u_max: np.ndarray,
+    t: float,
+) -> int:
+    """:func:`_rows_kernel`, with ``anchored`` the forces moved through the measured one.
+
+    The force at the estimate becomes ``measured`` (2,) [N] and the one at the
+    step's end ``f1 + (measured - f0)`` (the model's error at the start carried over).
+    """
+    if not anchored:
+        return _rows_kernel(
+            f0, du0, f1, du1, u_prev, foot, x, a, minv, stops, A, b, u_des, u_max, t
+        )
+    g1 = np.empty(2)
+    for i in range(2):
+        g1[i] = f1[i] + (measured[i] - f0[i])
+    return _rows_kernel(
+        measured, du0, g1, du1, u_prev, foot, x, a, minv, stops, A, b, u_des, u_max, t
+    )
+
+
+@numba.njit(cache=True)
 def _finite_rows(A: np.ndarray, b: np.ndarray) -> bool:
     """True if the sum of every entry of A (row sums first) and b is finite."""
     total = 0.0
@@ -1017,19 +1115,23 @@ def _clip(u: np.ndarray, u_max: np.ndarray) -> None:
 
 
 @numba.njit(cache=True)
-def _settle(
-    u: np.ndarray, u_max: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float, active: np.ndarray
-) -> None:
+def _settle(u: np.ndarray, u_max: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float) -> int:
     """Make u (nu,) finite (0 for a non-finite entry) and clip it into the box, in place.
 
-    ``active`` (2 nu + m,) then flags the limits u sits on within ``tol``, in
-    :func:`limit_names` order: box maxima, box minima, the m rows ``A u <= b``.
+    Returns:
+        The limits u then sits on within ``tol`` as bits, bit i for limit i in
+        :func:`limit_names` order: box maxima, box minima, the m rows ``A u <= b``.
     """
     nu = u.shape[0]
     for i in range(nu):
         u[i] = min(max(u[i], -u_max[i]), u_max[i]) if math.isfinite(u[i]) else 0.0
+    active = 0
     for i in range(nu):
-        active[i] = u[i] >= u_max[i] - tol
-        active[nu + i] = u[i] <= -u_max[i] + tol
+        if u[i] >= u_max[i] - tol:
+            active |= 1 << i
+        if u[i] <= -u_max[i] + tol:
+            active |= 1 << (nu + i)
     for i in range(A.shape[0]):
-        active[2 * nu + i] = b[i] - _dot(A[i], u) <= tol
+        if b[i] - _dot(A[i], u) <= tol:
+            active |= 1 << (2 * nu + i)
+    return active

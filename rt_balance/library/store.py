@@ -70,6 +70,7 @@ from importlib import resources
 from pathlib import Path
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from rt_balance.files import atomic_write
@@ -231,7 +232,9 @@ class TrajectoryLibrary:
     """M optimal trajectories with their gains and control regions.
 
     Build one with :meth:`from_arrays` or :meth:`from_trajectories`, load one with
-    :meth:`load` or :meth:`default`. Lookup is read-only and allocates little.
+    :meth:`load` or :meth:`default`. Lookup leaves the library as it is and
+    allocates little (the blended lookup writes two small vectors of its own:
+    one lookup at a time).
 
     Attributes:
         arrays: The arrays of :data:`ARRAYS` (read-only).
@@ -374,6 +377,8 @@ class TrajectoryLibrary:
             self._cells.append(cells)
         self._r_edges_list = self._r_edges.tolist()
         self._sqrt_w = sqrt_w
+        # The blended lookup's vectors (see _blend_vectors), rewritten by each lookup.
+        self._vec, self._vec_other = np.empty(3 + 2 * self.nx), np.empty(1 + self.nx)
         self._knot_traj = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
         self._index_blends(r_mid, robot)
 
@@ -585,14 +590,15 @@ class TrajectoryLibrary:
         else:
             w = float((p_hat - p_a) / (p_b - p_a)) if p_b > p_a else 0.0
             w = 0.0 if math.isnan(w) else min(max(w, 0.0), 1.0)
-        y = (x_hat * self._sqrt_w).tolist()
-        dist = seg.table @ [1.0, w, w * w, *y, *[w * v for v in y]]
+        vec, vec_other = self._vec, self._vec_other
+        _blend_vectors(np.asarray(x_hat, dtype=float), self._sqrt_w, w, vec, vec_other)
+        dist = seg.table @ vec
         k = int(dist.argmin())
         a = self.arrays
         cell = bisect.bisect_right(self._p_edges[row], p_hat) - 1
         others, other_table = self._others[row][min(max(cell, 0), len(self._cells[row]) - 1)]
         if others.size:
-            d_other = other_table @ [1.0, *y]
+            d_other = other_table @ vec_other
             j = int(d_other.argmin())
             if d_other[j] < dist[k]:
                 i = int(others[j])
@@ -604,7 +610,7 @@ class TrajectoryLibrary:
             traj = seg.pair[int(w)]
             knot = i - int(a["offsets"][traj])
             return Lookup(traj, knot, a["xs"][i], a["us"][i], a["K"][i], (traj, traj), 0.0)
-        x_bar, u_bar, K_bar = self._unstack(seg.start[k] + w * seg.delta[k])
+        x_bar, u_bar, K_bar = self._unstack(_blend_row(seg.start, seg.delta, k, w))
         return Lookup(seg.pair[int(w > 0.5)], k, x_bar, u_bar, K_bar, seg.pair, w)
 
     def blended_knot(
@@ -624,7 +630,7 @@ class TrajectoryLibrary:
         knot = min(max(knot, 0), max(n_i, n_j) - 1)
         seg = self._segments.get((i, j))
         if i != j and weight != 0.0 and seg is not None and knot < len(seg.start):
-            return (knot, *self._unstack(seg.start[knot] + weight * seg.delta[knot]))
+            return (knot, *self._unstack(_blend_row(seg.start, seg.delta, knot, weight)))
         ka = int(offsets[i]) + min(knot, n_i - 1)
         kb = int(offsets[j]) + min(knot, n_j - 1)
         return (knot, *self._blend(ka, kb, weight))
@@ -768,3 +774,36 @@ class TrajectoryLibrary:
         if library._digest() != manifest.get("arrays_sha256"):
             raise LibraryFileError(f"library file {path} is damaged: its checksum does not match.")
         return library
+
+
+# The blended lookup's arithmetic around its two matrix-vector products (left to
+# NumPy: its BLAS sums in another order than a loop, and the argmin must not move).
+
+
+@numba.njit(cache=True)
+def _blend_vectors(
+    x: np.ndarray, sqrt_w: np.ndarray, w: float, vec: np.ndarray, vec_other: np.ndarray
+) -> None:
+    """The vectors the blended lookup's tables multiply, for the estimate x (nx,).
+
+    With ``y = sqrt(D') x``: ``vec`` (3 + 2 nx,) ``= (1, w, w^2, y, w y)`` for a
+    segment's ``table`` and ``vec_other`` (1 + nx,) ``= (1, y)`` for a cell's
+    other knots (see :class:`_Segment` and :meth:`TrajectoryLibrary._index_blends`).
+    """
+    n = x.shape[0]
+    vec[0], vec[1], vec[2] = 1.0, w, w * w
+    vec_other[0] = 1.0
+    for i in range(n):
+        y = x[i] * sqrt_w[i]
+        vec[3 + i] = y
+        vec[3 + n + i] = w * y
+        vec_other[1 + i] = y
+
+
+@numba.njit(cache=True)
+def _blend_row(start: np.ndarray, delta: np.ndarray, k: int, w: float) -> np.ndarray:
+    """``start[k] + w delta[k]``: a segment's blended knot k, a new (nx + nu + nu nx,) row."""
+    out = np.empty(start.shape[1])
+    for i in range(start.shape[1]):
+        out[i] = start[k, i] + w * delta[k, i]
+    return out
