@@ -267,26 +267,28 @@ def test_controller_step_time(small_library, yardstick):
 
     2000 closed-loop steps with the paper's EKF, inside quiet_gc as in the loop.
     The wall-time median and the p99 of the thread's CPU time are guarded in
-    reference workloads (tests/conftest.py): 35 and 80, about 2.5x the 13-14 and
-    30-34 measured. On a shared 2-core machine a wall-time p99 measures the
+    reference workloads (tests/conftest.py): 15 and 30, about 3x the 5.0-5.2 and
+    8-11 measured (13-14 and 30-34 before the estimators' and the step's own
+    speed-ups). On a shared 2-core machine a wall-time p99 measures the
     other jobs' time slices as much as the step (the benchmark reports it). The
     default estimator (the IMM, four EKFs) has its own guard below.
     """
     ctrl = BalanceController(ROBOT, small_library, estimator=Ekf(ROBOT))
     wall, cpu = _step_times(ctrl, 2000, yardstick)
-    assert wall < 35.0 and cpu < 80.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
+    assert wall < 15.0 and cpu < 30.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
 
 
 def test_default_controller_step_time(small_library, yardstick):
-    """Guard for the default controller (IMM estimator): it misses the 0.5 ms p99 goal.
+    """Guard for the default controller (IMM estimator), whose estimator is most of the step.
 
-    Four EKF modes cost about three times the single EKF (benchmarks/
-    bench_estimator.py); median and CPU p99 are guarded at 60 and 80 reference
-    workloads, about 3x the 20 and 25 measured: a gross regression fails, the
-    goal itself is the benchmark's.
+    Four EKF modes cost about four single EKF steps (benchmarks/
+    bench_estimator.py); median and CPU p99 are guarded at 25 and 40 reference
+    workloads, about 3x the 7.6-8.3 and 10.5-13.7 measured (20 and 25 before
+    the estimators' and the step's own speed-ups): a gross regression fails, the
+    0.5 ms p99 goal itself is the benchmark's.
     """
     wall, cpu = _step_times(BalanceController(ROBOT, small_library), 1000, yardstick)
-    assert wall < 60.0 and cpu < 80.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
+    assert wall < 25.0 and cpu < 40.0, f"median {wall:.1f}, CPU p99 {cpu:.1f} reference workloads"
 
 
 def _step_times(ctrl, steps, yardstick):

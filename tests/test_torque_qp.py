@@ -262,8 +262,8 @@ def test_warm_started_solves_track_a_moving_target(yardstick):
         assert np.allclose(res.u, cold.u, atol=1e-5), k
         check_limits(res.u, x, 20.0, ROBOT.head)
     assert qp.fallbacks == 0
-    # Guard: 5 reference workloads (tests/conftest.py), about 2.5x the 1.9 measured
-    # (6.3 before the numba kernels of torque_qp.py).
+    # Guard: 5 reference workloads (tests/conftest.py), about 3x the 1.6 measured
+    # (2.1 before the preallocated linearisation, 6.3 before the numba kernels).
     ratio = np.median(times) / yardstick.unit
     assert ratio < 5.0, f"{ratio:.1f} reference workloads"
 
