@@ -553,11 +553,7 @@ class TrajectoryLibrary:
         if blend:
             return self._lookup_blended(x_hat, p_hat, r_hat)
         knots, scaled = self._cell(p_hat, r_hat)
-        y = (x_hat * self._sqrt_w).tolist()
-        dist = (scaled[0] - y[0]) ** 2
-        for j in range(1, len(y)):
-            dist += (scaled[j] - y[j]) ** 2
-        i = int(knots[dist.argmin()])
+        i = int(knots[_closest_knot(scaled, np.asarray(x_hat, dtype=float), self._sqrt_w)])
         traj = int(self._knot_traj[i])
         a = self.arrays
         knot = i - int(a["offsets"][traj])
@@ -798,6 +794,29 @@ def _blend_vectors(
         vec[3 + i] = y
         vec[3 + n + i] = w * y
         vec_other[1 + i] = y
+
+
+@numba.njit(cache=True)
+def _closest_knot(scaled: np.ndarray, x: np.ndarray, sqrt_w: np.ndarray) -> int:
+    """The column of ``scaled`` (nx, n), knots times ``sqrt(D')``, nearest ``sqrt(D') x``.
+
+    The paper's closest state under ``D' = diag(1, 1, 0.1, 0.1)`` (V.A): the squared
+    distance summed over the state's components in order, the first of equal ones.
+    """
+    nx, n = scaled.shape
+    y = np.empty(nx)
+    for j in range(nx):
+        y[j] = x[j] * sqrt_w[j]
+    best, arg = math.inf, 0
+    for k in range(n):
+        e = scaled[0, k] - y[0]
+        d = e * e
+        for j in range(1, nx):
+            e = scaled[j, k] - y[j]
+            d += e * e
+        if d < best:
+            best, arg = d, k
+    return arg
 
 
 @numba.njit(cache=True)
