@@ -140,16 +140,56 @@ def _result(lib, t):
     return res
 
 
+def _gaps(robot, lib, settings):
+    """|C'(p) - C(p)| [cost] at the quarter points of every constant-push region of lib."""
+    from rt_balance.trajopt.optimal import optimal_trajectory
+
+    a, gaps = lib.arrays, []
+    for t in np.flatnonzero(a["kind"] == 0):
+        p_lo, p_hi = a["region"][t, :2]
+        r = a["push"][t, 1]
+        for p in (p_lo + 0.25 * (p_hi - p_lo), p_hi - 0.25 * (p_hi - p_lo)):
+            problem = Problem.build(
+                robot,
+                np.zeros(4),
+                (p, r),
+                settings.horizon,
+                cop_margin=settings.cop_margin,
+                angle_margin=settings.angle_margin,
+            )
+            opt = optimal_trajectory(
+                robot,
+                np.zeros(4),
+                (p, r),
+                settings.horizon,
+                cop_margin=settings.cop_margin,
+                angle_margin=settings.angle_margin,
+            )
+            if opt.feasible:
+                gaps.append(
+                    abs(closed_loop_cost(robot, _result(lib, t), (p, r), problem) - opt.cost)
+                )
+    return np.array(gaps)
+
+
 @pytest.mark.slow
-def test_smaller_c_limit_gives_more_trajectories(robot, small, tmp_path):
-    finer = build_library(
-        robot,
-        BuildSettings(**{**SMALL.__dict__, "c_limit": 250.0, "impulse_velocities": ()}),
-        work_dir=tmp_path,
-    )
-    n_coarse = int((small.arrays["kind"] == 0).sum())
-    n_fine = int((finer.arrays["kind"] == 0).sum())
-    assert n_fine > n_coarse
+def test_smaller_c_limit_gives_more_trajectories_and_a_smaller_gap(robot, tmp_path):
+    """IV.C: a smaller C_limit cuts the pushes into more regions, each with less excess cost.
+
+    Both builds bisect the region edges to 1.25 N (SMALL's 5 N cannot resolve the
+    regions of C_limit 250, under 5 N wide near 30 N: its chain stops at once).
+    """
+    fine_grid = {**SMALL.__dict__, "p_tol": 1.25, "min_region": 0.5, "impulse_velocities": ()}
+    coarse = BuildSettings(**{**fine_grid, "c_limit": 1000.0})
+    fine = BuildSettings(**{**fine_grid, "c_limit": 250.0})
+    lib_coarse = build_library(robot, coarse, work_dir=tmp_path / "coarse")
+    lib_fine = build_library(robot, fine, work_dir=tmp_path / "fine")
+    n_coarse = int((lib_coarse.arrays["kind"] == 0).sum())
+    n_fine = int((lib_fine.arrays["kind"] == 0).sum())
+    assert n_fine > n_coarse, (n_fine, n_coarse)
+    gap_coarse, gap_fine = _gaps(robot, lib_coarse, coarse), _gaps(robot, lib_fine, fine)
+    assert gap_fine.mean() < gap_coarse.mean(), (gap_fine.mean(), gap_coarse.mean())
+    assert gap_fine.max() < gap_coarse.max(), (gap_fine.max(), gap_coarse.max())
 
 
 def test_resume_runs_nothing_twice(robot, tmp_path, monkeypatch):
