@@ -192,6 +192,29 @@ def test_smaller_c_limit_gives_more_trajectories_and_a_smaller_gap(robot, tmp_pa
     assert gap_fine.max() < gap_coarse.max(), (gap_fine.max(), gap_coarse.max())
 
 
+def test_uniform_grid_and_recovery_trajectories(robot, tmp_path):
+    """IV.A: constant pushes every uniform_p_step on the grid, and a recovery trajectory."""
+    settings = BuildSettings(
+        **{**TINY.__dict__, "adaptive": False, "recovery_angles": ((0.05, 0.1),)}
+    )
+    lib = build_library(robot, settings, work_dir=tmp_path)
+    a = lib.arrays
+    constant, recovery = a["kind"] == 0, a["kind"] == 2
+    np.testing.assert_allclose(np.sort(a["push"][constant, 0]), [-10.0, 0.0, 10.0])
+    regions = a["region"][constant][np.argsort(a["push"][constant, 0])]
+    np.testing.assert_allclose(regions[:, :2], [[-15, -5], [-5, 5], [5, 15]])
+    assert recovery.sum() == 1
+    np.testing.assert_allclose(a["x0"][recovery][0], [0.05, 0.1, 0.0, 0.0])
+    np.testing.assert_allclose(a["push"][recovery][0, 0], 0.0)
+    for t in range(lib.size):
+        us = lib.trajectory(t)[1]
+        problem = Problem.build(robot, a["x0"][t], tuple(a["push"][t]), settings.horizon)
+        v = problem.violation(problem.rollout(us), us)
+        assert v["torque"] <= 1e-6 and v["foot"] <= 1e-6 and v["angle"] <= 1e-4, (t, v)
+    rec = np.flatnonzero(recovery)[0]
+    assert np.abs(lib.trajectory(rec)[0][-1]).max() < 0.05  # back upright
+
+
 def test_resume_runs_nothing_twice(robot, tmp_path, monkeypatch):
     first = build_library(robot, TINY, work_dir=tmp_path)
 
