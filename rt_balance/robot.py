@@ -1147,6 +1147,16 @@ def _push_torque_kernel(
 
 
 @numba.njit(cache=True)
+def _torque_kernel(
+    q: np.ndarray, u: np.ndarray, p: float, r: float, chain: np.ndarray, k: int, tau: np.ndarray
+) -> None:
+    """The joints' torque ``tau = u + J_c^T F`` (nq,) [N m]: u (nu,) plus the push's."""
+    _push_torque_kernel(q, p, r, chain, k, tau)
+    for i in range(u.shape[0]):
+        tau[i] += u[i]
+
+
+@numba.njit(cache=True)
 def _accel_jacobian_kernel(
     a_q: np.ndarray, a_v: np.ndarray, minv: np.ndarray, w: np.ndarray, jac: np.ndarray
 ) -> None:
@@ -1288,16 +1298,15 @@ def _trajectory_knot_kernel(
     """Knot k of :meth:`Robot.trajectory_derivatives` from its ABA derivatives.
 
     Eq. (2) and its Jacobian into ``x_next[k]``, ``jac[k]`` (:func:`_euler_step_kernel`),
-    the ankle force into ``force[k]``, ``force_jac[k]`` (:func:`_com_force_kernel`,
-    the centre of mass's kinematics in closed form, ``segments`` as there),
+    the ankle force into ``force[k]``, ``force_jac[k]`` (:func:`_com_force_from_jacobian`
+    on the Euler step's ``jac_a``: the centre of mass's kinematics in closed form,
+    ``segments`` as in :func:`_com_force_kernel`),
     then knot k+1's ``q, v, tau, w`` (:func:`_torque_terms_kernel`) for the next
     Pinocchio calls: one compiled call a knot. ``xs`` (N, nx), ``us`` (N, nu),
     ``push`` (N, 2); the rest as in those kernels.
     """
     _euler_step_kernel(xs[k], a, a_q, a_v, minv, w, h, jac_a, x_next[k], jac[k])
-    _com_force_kernel(
-        q, v, a, segments, a_q, a_v, minv, w, push[k, 0], weight, jac_a, force[k], force_jac[k]
-    )
+    _com_force_from_jacobian(q, v, a, segments, jac_a, push[k, 0], weight, force[k], force_jac[k])
     if k + 1 < xs.shape[0]:
         _torque_terms_kernel(
             xs[k + 1],
@@ -1330,9 +1339,7 @@ def _rk4_stage_kernel(
     """An RK4 stage's point ``s = x + c rate`` (nx,) and its torque ``u + J_c^T F`` (nq,)."""
     for i in range(x.shape[0]):
         s[i] = x[i] + c * rate[i]
-    _push_torque_kernel(s[: u.shape[0]], p, r, chain, k, tau)
-    for i in range(u.shape[0]):
-        tau[i] += u[i]
+    _torque_kernel(s[: u.shape[0]], u, p, r, chain, k, tau)
 
 
 @numba.njit(cache=True)
@@ -1428,8 +1435,16 @@ def _momentum_rate(
     angles [rad], rates [rad/s] and accelerations [rad/s^2].
     """
     omega, alpha, gx, gz = _world_segments(q, v, a, segments)
+    return _momentum_sum(omega, alpha, gx, gz)
+
+
+@numba.njit(cache=True)
+def _momentum_sum(
+    omega: np.ndarray, alpha: np.ndarray, gx: np.ndarray, gz: np.ndarray
+) -> tuple[float, float]:
+    """:func:`_momentum_rate` from the links' :func:`_world_segments` (each (nq,))."""
     fx, fz = 0.0, 0.0
-    for k in range(q.shape[0]):
+    for k in range(omega.shape[0]):
         fx += -alpha[k] * gz[k] - omega[k] * omega[k] * gx[k]
         fz += alpha[k] * gx[k] - omega[k] * omega[k] * gz[k]
     return fx, fz
@@ -1494,11 +1509,27 @@ def _com_force_kernel(
     ``weight = m g`` [N]. It matches Pinocchio's centroidal derivatives
     (:func:`_force_kernel`) to rounding.
     """
-    n, width = jac_a.shape
     _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
+    _com_force_from_jacobian(q, v, a, segments, jac_a, p, weight, f, jac)
+
+
+@numba.njit(cache=True)
+def _com_force_from_jacobian(
+    q: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    segments: np.ndarray,
+    jac_a: np.ndarray,
+    p: float,
+    weight: float,
+    f: np.ndarray,
+    jac: np.ndarray,
+) -> None:
+    """:func:`_com_force_kernel` given the accelerations' Jacobian ``jac_a`` (nv, nx + nu + 2)."""
+    n, width = jac_a.shape
     h = np.zeros((2, 3 * n))  # [d/dq | d/dv | d/da] of m a_com, (x, z) rows
-    fx, fz = _momentum_rate(q, v, a, segments)
     omegas, alphas, gxs, gzs = _world_segments(q, v, a, segments)
+    fx, fz = _momentum_sum(omegas, alphas, gxs, gzs)
     for k in range(n):
         omega, alpha, gx, gz = omegas[k], alphas[k], gxs[k], gzs[k]
         for j in range(k + 1):

@@ -74,7 +74,7 @@ from rt_balance.robot import (
     Equilibrium,
     _euler_state_kernel,
     _momentum_rate,
-    _push_torque_kernel,
+    _torque_kernel,
 )
 from rt_balance.trajopt.problem import F_Z_MIN, Problem, Status, TrajectoryResult
 from rt_balance.trajopt.small_qp import law_kernel, qp_kernel
@@ -840,12 +840,7 @@ def _command_kernel(
         for j in range(nx):
             acc += G[i, j] * (x[j] - x_nom[j])
         u[i] = min(max(acc, -u_max[i]), u_max[i])
-    if p != 0.0:
-        _push_torque_kernel(x[: x.size // 2], p, r, chain, link, tau)
-    else:
-        tau[:] = 0.0
-    for i in range(nu):
-        tau[i] += u[i]
+    _torque_kernel(x[: x.size // 2], u, p, r, chain, link, tau)
 
 
 @numba.njit(cache=True)
