@@ -149,22 +149,10 @@ def _gaps(robot, lib, settings):
         p_lo, p_hi = a["region"][t, :2]
         r = a["push"][t, 1]
         for p in (p_lo + 0.25 * (p_hi - p_lo), p_hi - 0.25 * (p_hi - p_lo)):
-            problem = Problem.build(
-                robot,
-                np.zeros(4),
-                (p, r),
-                settings.horizon,
-                cop_margin=settings.cop_margin,
-                angle_margin=settings.angle_margin,
-            )
-            opt = optimal_trajectory(
-                robot,
-                np.zeros(4),
-                (p, r),
-                settings.horizon,
-                cop_margin=settings.cop_margin,
-                angle_margin=settings.angle_margin,
-            )
+            args = (robot, np.zeros(4), (p, r), settings.horizon)
+            margins = {"cop_margin": settings.cop_margin, "angle_margin": settings.angle_margin}
+            problem = Problem.build(*args, **margins)
+            opt = optimal_trajectory(*args, **margins)
             if opt.feasible:
                 gaps.append(
                     abs(closed_loop_cost(robot, _result(lib, t), (p, r), problem) - opt.cost)
