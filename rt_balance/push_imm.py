@@ -20,10 +20,10 @@ probabilities ``mu_i`` come from the innovations' likelihoods. Notation::
     y_i(k+1) = g(y_i, u) + w,  w ~ N(0, S)             eqs. (8), (11)
     anchor:  r_i = r + n,  n ~ N(0, (spacing / 2)^2)    each step, before the update
     mixing:  y_0j = sum_i mu_i|j y_i,  P_0j = sum_i mu_i|j (P_i + dy dy')
-    mu_j(k) ~ likelihood_j(z(k)) sum_i pi_ij mu_i(k-1)
+    mu_j(k) ~ likelihood_j(z(k))^w sum_i pi_ij mu_i(k-1),  w = min(1, s^2 / locate^2)
     output:  y = sum_j mu_j y_j
 
-Three further departures from the paper's filter, each measured in closed loop
+Four further departures from the paper's filter, each measured in closed loop
 with the library controller (the 42 N head push from t = 0, the 50 N pulse and
 the 15/45/25 N sequence all fall under the paper's filter; see the README):
 
@@ -42,10 +42,7 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   0.01 rad/s). The force rows get a linearisation allowance of 0.1 N. With
   0.05 N the library controller lost the 50 N head pulse on 4 of 14 seeds and
   the 55 N head push on 2 of 6; with 0.1 N both hold on every seed (0.2 N
-  loses the 60 N push). It also halves the over-confidence: over 4 x 50
-  Monte-Carlo runs of the bank's own model the ANEES is 5-16 (9-34 with
-  0.05 N) against 6 for a consistent filter; the excess comes from the few
-  runs in 50 where the bank takes the wrong location first.
+  loses the 60 N push).
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
   squared exceeds the ``onset_probability`` chi-square quantile, or a
   component would fail the gate, the update is redone with the push variance
@@ -57,16 +54,40 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   (133 N at r = 0.435 m for a 50 N head push, and the foot tilted). A push
   starting is found in that step instead of being crept up to at 1 N per
   step, or gated and the filter re-initialised.
+* The likelihoods weigh the modes by what they say about the location. The
+  modes differ only through their ``p r`` terms, so without a significant
+  push their likelihoods differ by noise and linearisation, and the mode
+  probabilities wandered onto wrong locations ([0.01, 0.72, 0.26, 0.01]
+  after 0.5 s without a push); at an onset the inflated push variance ranks
+  the modes by how far it spreads their force (the largest ``df/dp`` wins),
+  and the bank took a backward push low on the torso for a forward one at the
+  head, lost the right mode to the mixing and re-initialised 70 ms later. So
+  the log-likelihoods are scaled by ``w``: 0 at an onset step, else the
+  push's squared significance ``s^2 = sum_j c_j p_j^2 / P_j,pp`` (updated
+  modes, ``c`` the predicted mode probabilities) over ``locate_significance^2``
+  (1.75 sigma), at most 1. Without a push the probabilities relax toward
+  uniform at the switching rate. Over 50 Monte-Carlo runs of the bank's own
+  model from standing (tests/test_estimator.py, ``imm_nees_runs``; seeds
+  0-15) the time-averaged ANEES is 5.6-6.6 against 6 for a consistent filter
+  and the 95 % bounds [5.08, 7.00]; 7.9-9.2 without the weight (seeds 0-7).
+  The threshold is a compromise measured both ways: at 2 sigma the ANEES
+  stays within 5.5-6.4 but the library controller lost the 55 N head push
+  on seed 0 (12 of seeds 0-13 held it, as without the weight, on other
+  seeds); at 1.5 sigma one of the 16 sets reached 14 (one run settled on the
+  wrong side of a 5 N push). At 1.75 sigma the controller holds 55 N on 13
+  and 60 N on 12 of seeds 0-13 (without the weight 12 and 11).
 
 Measured on the paper's three scenarios (tests/test_estimator.py, paper
-noise, seeds 1-2): from 0.5 s after each change ``p`` stays within 1.3 N and
-``r`` within 0.02 m, and the state lies within 3 sigma 92-99 % of the time. At
-a push's onset from standing the bank can first take the other hypothesis (a
-backward push low on the torso for a forward one at the head: the mode
-probabilities wander while there is no push to locate) and re-initialises
-once when the ankle force keeps disagreeing, 40 ms later. Four modes cost
-about four EKF steps (benchmarks/bench_estimator.py: 139 against 32 us in a
-quiet period), most of it the RK4 prediction's extra ABA calls.
+noise, seeds 1-4): from 0.5 s after each change ``p`` stays within 1.3 N and
+``r`` within 0.03 m, the state lies within 3 sigma 98-100 % of the time, and
+no run re-initialises (with the likelihoods weighed fully: 90-99 %, and one
+re-initialisation at the onset of 7 of the 8 runs of the 42 N push and the 50 N
+pulse). Started with a push already acting (``P0``'s 20 N), the first steps
+are over-confident: the ANEES of 50 runs from a push drawn from ``P0`` is
+8-12, from the ankle force's velocity-squared terms while the push is still
+tens of newtons off. Four modes cost about four EKF steps
+(benchmarks/bench_estimator.py: 139 against 32 us in a quiet period), most of
+it the RK4 prediction's extra ABA calls.
 
 Hardening as in :class:`~rt_balance.estimator.Ekf`: Joseph-form updates kept
 symmetric; non-finite, absurd or stuck components dropped; a component whose
@@ -124,6 +145,10 @@ class PushImmSettings:
             velocities [rad/s], push [N]).
         switch: Probability per step of leaving a mode (IMM transition matrix).
         mode_floor: Lower bound of a mode probability, so a mode can come back.
+        locate_significance: The push's significance ``|p| / sigma_p`` from
+            which the innovations' likelihoods weigh the modes fully; below it
+            their log-likelihoods are scaled by ``(|p| / sigma_p)^2`` over its
+            square (the modes differ only through ``p r``).
         onset_probability: Chi-square probability of the onset test on the best
             mode's NIS (nz degrees of freedom).
         onset_std: Push standard deviation [N] added at an onset.
@@ -147,6 +172,7 @@ class PushImmSettings:
     initial_std: tuple[float, float, float] = (0.003, 0.01, 20.0)
     switch: float = 0.01
     mode_floor: float = 1e-4
+    locate_significance: float = 1.75
     onset_probability: float = 0.9999
     onset_std: float = 30.0
     gate_probability: float = 0.9999
@@ -163,11 +189,14 @@ class PushImmSettings:
             self.angle_noise,
             self.force_noise,
             self.onset_std,
+            self.locate_significance,
             self.push_limit,
             *self.initial_std,
         )
         if not all(math.isfinite(v) and v > 0.0 for v in positive) or len(self.initial_std) != 3:
-            raise ValueError("PushImmSettings: noise, initial and limit values must be positive.")
+            raise ValueError(
+                "PushImmSettings: noise, initial, significance and limit values must be positive."
+            )
         if self.locations < 1 or self.reinit_after < 1 or self.stuck_after < 0:
             raise ValueError("PushImmSettings: locations, reinit_after >= 1, stuck_after >= 0.")
         if not (0.0 <= self.switch < 1.0 and 0.0 < self.mode_floor < 1.0):
@@ -359,6 +388,7 @@ class PushImm:
             self._onset_var,
             self.r_max,
             s.mode_floor,
+            s.locate_significance,
             s.reinit_after,
             self._limits,
             ys,
@@ -596,6 +626,7 @@ def _update_kernel(
     c: np.ndarray,
     r_max: float,
     mode_floor: float,
+    locate: float,
     mu: np.ndarray,
 ) -> float:
     """Eqs. (17)-(20) per mode on the components ``idx``, ``r`` onto the link, and ``mu``.
@@ -604,9 +635,12 @@ def _update_kernel(
     ``(I - K H) P (I - K H)' + K T K'``, symmetrised; ``r`` projected onto
     ``[0, r_max]`` along each covariance (the estimate projection of
     constrained Kalman filtering, as the EKF's). The mode probabilities ``mu``
-    (n,) come from ``c`` and the innovations' likelihoods, floored at
-    ``mode_floor``. Returns the NIS mixed by ``c`` (``nan`` if an innovation
-    covariance is not positive definite; 0 with no component).
+    (n,) come from ``c`` and the innovations' likelihoods raised to the
+    weight ``min(1, s / locate)``, ``s = sum_j c_j p_j^2 / P_j,pp`` the
+    updated push's squared significance (``locate = inf``: weight 0, ``mu =
+    c``), floored at ``mode_floor``. Returns the NIS mixed by ``c`` (``nan``
+    if an innovation covariance is not positive definite; 0 with no
+    component).
     """
     n = ys.shape[0]
     loglik = np.zeros(n)
@@ -624,8 +658,13 @@ def _update_kernel(
             P = 0.5 * (P + P.T)
         Ps[j] = P
         onto_interval(ys[j], P, 0.0, r_max)
+    nx = ys.shape[1] - 2
+    significance = 0.0
     for j in range(n):
-        loglik[j] += math.log(max(c[j], 1e-300))
+        significance += c[j] * ys[j, nx] * ys[j, nx] / Ps[j, nx, nx]
+    weight = min(1.0, significance / locate)
+    for j in range(n):
+        loglik[j] = weight * loglik[j] + math.log(max(c[j], 1e-300))
     w = np.exp(loglik - loglik.max())
     w = np.maximum(w / w.sum(), mode_floor)
     mu[:] = w / w.sum()
@@ -646,6 +685,7 @@ def _update_all_kernel(
     onset_var: float,
     r_max: float,
     mode_floor: float,
+    locate: float,
     reinit_after: int,
     limits: np.ndarray,
     ys: np.ndarray,
@@ -663,7 +703,9 @@ def _update_all_kernel(
     f)`` (f (n, 2) [N]), 0 where not ``usable`` (nz,) bool. An onset (the
     best mode's NIS above ``onset``, or a component failing the gate ``gate1``,
     :func:`_gate_kernel`) adds ``onset_var`` [N^2] to every mode's push
-    variance and gates again. ``rejected`` (nz,) int counts each component's
+    variance and gates again, and the likelihoods leave the mode probabilities
+    as predicted; otherwise they weigh fully from a push of ``locate``
+    standard deviations [-]. ``rejected`` (nz,) int counts each component's
     consecutive rejections in place; ``used`` (nz,) bool gets the components
     used. Then :func:`_update_kernel` in place on ``ys`` (n, ny), ``Ps`` (n,
     ny, ny) and into ``mu`` (n,) (``c`` (n,) the predicted mode
@@ -712,7 +754,12 @@ def _update_all_kernel(
         used[i] = usable[i] and not gated_mask[i]
         rejected[i] = rejected[i] + 1 if gated_mask[i] else 0
         gated += gated_mask[i]
-    nis = _update_kernel(ys, Ps, H, T, e, np.flatnonzero(used), c, r_max, mode_floor, mu)
+    # At an onset the likelihoods rank the modes by how far their vague push
+    # prior spreads (the largest df/dp wins), not by the location: they wait.
+    locate_now = math.inf if best > onset or first_gated else locate**2
+    nis = _update_kernel(
+        ys, Ps, H, T, e, np.flatnonzero(used), c, r_max, mode_floor, locate_now, mu
+    )
     if not math.isfinite(nis):
         return _SINGULAR, nis, gated, best, first_gated
     for i in range(nz):

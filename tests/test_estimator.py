@@ -462,6 +462,70 @@ def test_push_imm_step_time_guard(yardstick):
     assert ratio < 18.0, f"{ratio:.1f} reference workloads"
 
 
+def imm_nees_runs(runs, steps, seed=0):
+    """NEES (runs, steps) of the bank against a truth from its own model.
+
+    The truth starts as :meth:`PushImm.reset` says the robot does: upright at
+    rest (angles and velocities drawn from ``P0``'s 3 mrad and 0.01 rad/s), no
+    push, every location equally likely (``r`` a grid point drawn uniformly
+    plus ``N(0, (spacing / 2)^2)``, the bank's prior, onto the link). Each step
+    its state moves by RK4 over T (the bank's prediction) plus the bank's
+    process noise ``S`` (1e-4 rad, 1e-3 rad/s), the push and its location as
+    random walks of ``S`` (1 N, 0.01 m a step, ``r`` kept on the link), and it
+    is measured with the paper's ``T`` (0.01 rad, 0.01 N): the bank's 0.1 N
+    force allowance is its own. The bank's ``P0`` allows a 20 N push already
+    acting, which this truth has not: its first steps are conservative. The
+    true push is cancelled at the joints and an LQR on the true state (upright,
+    unclipped) keeps the robot standing. The NEES is the error's against the
+    mixture's covariance (:attr:`PushImm.covariance`, the spread of the modes'
+    means included).
+    """
+    from rt_balance.push_imm import PushImm
+
+    rng = np.random.default_rng(seed)
+    law = gain(0.0, HEAD)
+    nees = np.empty((runs, steps))
+    for i in range(runs):
+        imm = PushImm(ROBOT)
+        LS = np.linalg.cholesky(imm.S)
+        y = np.sqrt(np.diag(imm.P0)) * rng.standard_normal(imm.ny)
+        y[-2] = 0.0
+        y[-1] = min(max(y[-1] + rng.choice(imm.locations), 0.0), HEAD)
+        u = np.zeros(ROBOT.nu)
+        for k in range(steps):
+            x = ROBOT.predict_derivatives(y[:4], u, y[4], y[5]).x_next
+            y = np.concatenate((x, y[4:])) + LS @ rng.standard_normal(imm.ny)
+            y[5] = min(max(y[5], 0.0), HEAD)
+            z = np.concatenate((y[:2], ROBOT.ankle_force(y[:4], u, y[4], y[5])))
+            est = imm.step(u, z + SIGMA * rng.standard_normal(4))
+            err = y - est.y
+            nees[i, k] = err @ np.linalg.solve(imm.covariance, err)
+            push = (
+                ROBOT.static_torque(y[:2], 0.0, 0.0)[0] - ROBOT.static_torque(y[:2], y[4], y[5])[0]
+            )
+            u = -push - law.K @ y[:4]
+    return nees
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_push_imm_nees_inside_chi_square_bounds_over_50_runs(seed):
+    """The bank's time-averaged ANEES over 50 runs of its own model inside its 95% bounds.
+
+    The truth is :func:`imm_nees_runs`'. Measured (seeds 0-15): 5.6-6.6 in
+    [5.08, 7.00], step by step 3.7-9.3; before the likelihoods' weight by the
+    push's significance (``PushImmSettings.locate_significance``, seeds 0-7)
+    7.9-9.2, step by step up to 14.7, from runs where the mode probabilities
+    settled on a wrong location while the push was too small to locate. Checked here:
+    the time average inside the bounds, each step within a factor two of ny.
+    """
+    runs, steps, ny = 50, 100, ROBOT.nx + 2
+    anees = imm_nees_runs(runs, steps, seed).mean(axis=0)
+    lo = chi2_quantile(0.025, runs * ny) / runs
+    hi = chi2_quantile(0.975, runs * ny) / runs
+    assert lo <= anees.mean() <= hi, anees.mean()
+    assert np.all((anees >= ny / 2) & (anees <= 2 * ny)), anees
+
+
 @pytest.mark.parametrize("kind", list(FAULTS))
 def test_push_imm_faults_stay_finite(kind):
     from rt_balance.push_imm import PushImm
@@ -491,11 +555,12 @@ def test_push_imm_tracks_the_paper_scenarios_within_the_briefs_bounds(name, seed
     """The IMM (the controllers' default) meets the brief's bounds outright.
 
     From 0.5 s after each change (a shorter push: its last 0.1 s) every step has
-    p within 2 N and r within 0.05 m (measured: at most 1.3 N and 0.02 m over
-    seeds 1-2); the state lies within 3 sigma 92-99 % of the steps. At most one
-    re-initialisation per change, as for the EKF: at an onset from standing the
-    bank can take the other location first and re-initialise once (module
-    docstring of rt_balance/push_imm.py).
+    p within 2 N and r within 0.05 m (measured: at most 1.3 N and 0.03 m over
+    seeds 1-4); the state lies within 3 sigma 98-100 % of the steps (checked:
+    95 %). No re-initialisation: at an onset from standing the mode
+    probabilities wait for the motion (module docstring of
+    rt_balance/push_imm.py; before, the bank took the other location first
+    and re-initialised once in 7 of 8 such runs).
     """
     from rt_balance.push_imm import PushImm
 
@@ -512,8 +577,8 @@ def test_push_imm_tracks_the_paper_scenarios_within_the_briefs_bounds(name, seed
             assert np.abs(r_hat[window] - rs[window]).max() <= 0.05, start
     x_hat = np.array([e.x for e in ests])
     sd = np.sqrt(np.array([e.P_diag for e in ests]))[:, : ROBOT.nx]
-    assert (np.abs(x_hat - xs) <= 3.0 * sd).mean() >= 0.9
-    assert ests[-1].resets <= len(changes)
+    assert (np.abs(x_hat - xs) <= 3.0 * sd).mean() >= 0.95
+    assert ests[-1].resets == 0
 
 
 def test_push_imm_covariance_is_the_mixtures():
