@@ -68,8 +68,10 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   (1.75 sigma), at most 1. Without a push the probabilities relax toward
   uniform at the switching rate. Over 50 Monte-Carlo runs of the bank's own
   model from standing (tests/test_estimator.py, ``imm_nees_runs``; seeds
-  0-15) the time-averaged ANEES is 5.6-6.6 against 6 for a consistent filter
-  and the 95 % bounds [5.08, 7.00]; 7.9-9.2 without the weight (seeds 0-7).
+  0-23) the time-averaged ANEES is 5.3-7.0 against 6 for a consistent filter
+  and the 95 % bounds [5.08, 7.00], inside them on 23 of the 24 seeds (seed
+  18: 7.02; a consistent filter is outside on 5 %); 7.9-9.2 without the
+  weight (seeds 0-7).
   The threshold is a compromise measured both ways: at 2 sigma the ANEES
   stays within 5.5-6.4 but the library controller lost the 55 N head push
   on seed 0 (12 of seeds 0-13 held it, as without the weight, on other

@@ -511,8 +511,9 @@ def imm_nees_runs(runs, steps, seed=0):
 def test_push_imm_nees_inside_chi_square_bounds_over_50_runs(seed):
     """The bank's time-averaged ANEES over 50 runs of its own model inside its 95% bounds.
 
-    The truth is :func:`imm_nees_runs`'. Measured (seeds 0-15): 5.6-6.6 in
-    [5.08, 7.00], step by step 3.7-9.3; before the likelihoods' weight by the
+    The truth is :func:`imm_nees_runs`'. Measured (seeds 0-23): 5.3-7.0,
+    inside [5.08, 7.00] on 23 of the 24 seeds (seed 18: 7.02), step by step
+    3.3-12.0 (seeds 0-2: 3.8-7.8); before the likelihoods' weight by the
     push's significance (``PushImmSettings.locate_significance``, seeds 0-7)
     7.9-9.2, step by step up to 14.7, from runs where the mode probabilities
     settled on a wrong location while the push was too small to locate. Checked here:
