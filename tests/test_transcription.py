@@ -8,6 +8,7 @@ import pytest
 
 from rt_balance.cost import lqr
 from rt_balance.robot import Robot
+from rt_balance.trajopt.interior_qp import InteriorPointQp
 from rt_balance.trajopt.problem import Problem, Status
 from rt_balance.trajopt.transcription import _Transcription, solve_sqp
 
@@ -150,6 +151,75 @@ def test_infeasible_head_push_is_reported_fast(robot):
     assert np.all(np.isfinite(res.xs)) and np.all(np.isfinite(res.us))
     assert np.isfinite(res.cost)
     assert elapsed < 30.0
+
+
+def dense_ipm(H, E, F):
+    """An InteriorPointQp over dense H (n, n), E (m_e, n), F (m_i, n), and their values."""
+    n, m_e = H.shape[0], E.shape[0]
+    hr, hc = np.nonzero(np.ones_like(H))
+    er, ec = np.nonzero(np.ones_like(E))
+    fr, fc = np.nonzero(np.ones_like(F))
+    qp = InteriorPointQp(n, hr, hc, er, ec, fr, fc, np.arange(n), n + np.arange(m_e))
+    return qp, H[hr, hc], E[er, ec], F[fr, fc]
+
+
+def test_interior_point_proves_infeasibility_only_of_infeasible_qps():
+    """Farkas certificates from the interior point's multipliers, against the truth.
+
+    In the box [-1, 1]^n, a row ``sum(z) <= d`` with ``d < -n`` cannot be met
+    (infeasible); with ``d = 0`` z = 0 meets every row (feasible). An unfinished
+    solve of the feasible QP must not be called infeasible.
+    """
+    rng = np.random.default_rng(3)
+    n = 6
+    for trial in range(20):
+        A = rng.normal(size=(n, n))
+        H = A @ A.T + np.eye(n)
+        E = rng.normal(size=(2, n)) * 0.1
+        F = np.vstack((np.ones(n), rng.normal(size=(2, n))))
+        qp, hv, ev, fv = dense_ipm(H, E, F)
+        g, e = rng.normal(size=n), np.zeros(2)
+        lo, hi = -np.ones(n), np.ones(n)
+        excess = 0.1 + trial * 0.05
+        infeasible = qp.solve(hv, g, ev, e, lo, hi, fv, np.array([-n - excess, 5.0, 5.0]), 0 * g)
+        assert not infeasible.converged and infeasible.infeasible, trial
+        feasible = np.array([0.0, 5.0, 5.0])  # z = 0 meets every row
+        done = qp.solve(hv, g, ev, e, lo, hi, fv, feasible, 0 * g)
+        assert done.converged and not done.infeasible, trial
+        unfinished = qp.solve(hv, g, ev, e, lo, hi, fv, feasible, 0 * g, max_iter=2)
+        assert not unfinished.converged and not unfinished.infeasible, trial
+
+
+def test_interior_point_certificate_agrees_with_proxsuite(robot):
+    """The SQP's first QP of a 150 N head push: proven infeasible, as proxsuite finds it."""
+    problem = Problem.build(robot, np.zeros(robot.nx), (150.0, robot.head), 100)
+    tr = _Transcription(problem)
+    z = tr.pack(np.tile(problem.x0, (problem.N + 1, 1)), np.zeros((problem.N, robot.nu)))
+    lin = tr.linearise(z)
+    status, _, _ = tr.solve_qp(z, lin)
+    assert status == "PRIMAL_INFEASIBLE"
+    assert not tr._initialised  # the interior point's proof: proxsuite never ran
+    # The same QP (the values solve_qp wrote) given to proxsuite.
+    b = tr.A_eq @ z - (lin.xs[1:] - lin.f).ravel()
+    tr.qp.init(tr.H, tr.g, tr.A_eq, b, tr.C, tr.l, tr.u)
+    tr.qp.solve()
+    assert tr.qp.results.info.status.name == "PROXQP_PRIMAL_INFEASIBLE"
+
+
+def test_near_limit_head_push_is_found_through_an_infeasible_qp(robot):
+    """55 N at the head, 300 knots, from standing still: a QP on the way is infeasible.
+
+    The SQP's iterate reaches a linearisation no trajectory satisfies; the
+    continuation from half the push finds the trajectory (the robot survives up
+    to about 62 N at the head), within every limit.
+    """
+    problem = Problem.build(robot, np.zeros(robot.nx), (55.0, robot.head), 300)
+    start = time.perf_counter()
+    res = solve_sqp(problem, tol=3e-3, rtol=1e-4)
+    assert "continuation" in res.message, res.message
+    assert res.status is Status.FEASIBLE, res.message
+    assert max(res.violation.values()) <= 3e-3
+    assert time.perf_counter() - start < 30.0
 
 
 def test_too_fast_initial_velocity_is_infeasible(robot):

@@ -20,9 +20,12 @@ O(n b^2) for half bandwidth b, a millisecond at 300 knots, where a general
 sparse solver spends tens. The sparsity pattern is fixed, so every index into
 the band is computed once.
 
-The method stops at a tolerance relative to the problem's scale. It does not
-judge infeasibility: when it fails to converge the caller falls back to a solver
-that does (proxsuite in :mod:`rt_balance.trajopt.transcription`).
+The method stops at a tolerance relative to the problem's scale. When it fails
+to converge it judges infeasibility only by proof: on an infeasible QP the
+multipliers grow without bound along a Farkas direction, and the last ones are
+checked as a certificate (:meth:`InteriorPointQp._certified_infeasible`). Without
+one the caller falls back to a solver that judges the rest (proxsuite in
+:mod:`rt_balance.trajopt.transcription`).
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class IpmResult:
         x: (n,) primal solution. y: (m_e,) equality multipliers.
         lam: (2 n + m_i,) inequality multipliers (upper box, lower box, F rows).
         iterations: Newton iterations taken.
+        infeasible: Not converged, and the last multipliers prove the QP
+            infeasible (a Farkas certificate, checked with a margin for rounding).
     """
 
     converged: bool
@@ -60,6 +65,7 @@ class IpmResult:
     y: np.ndarray
     lam: np.ndarray
     iterations: int
+    infeasible: bool = False
 
 
 class InteriorPointQp:
@@ -224,7 +230,40 @@ class InteriorPointQp:
                 lam = lam + a_d * dlam
                 if not (np.abs(x).max() < _DIVERGED and np.abs(lam).max() < _DIVERGED):
                     break
-        return IpmResult(False, x, y, lam, it)
+        infeasible = self._certified_infeasible(ops, y, lam[2 * n :], e, lo, hi, d)
+        return IpmResult(False, x, y, lam, it, infeasible)
+
+    def _certified_infeasible(
+        self,
+        ops: _Operators,
+        y: np.ndarray,
+        lam_f: np.ndarray,
+        e: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        d: np.ndarray,
+    ) -> bool:
+        """Whether (y, lam_f) prove that no z meets the rows (Farkas' lemma).
+
+        For every z in the box with ``E z = e`` and ``F z <= d``, and every y and
+        ``lam_f >= 0``: ``r'z <= e'y + d'lam_f`` with ``r = E'y + F'lam_f``. Over
+        the box ``r'z`` is at least ``sum_i min(r_i lo_i, r_i hi_i)``; when that
+        bound exceeds ``e'y + d'lam_f`` no such z exists. The margin covers the
+        rounding of every sum (1e-9 of their absolute terms, against about 1e-12).
+
+        Args:
+            ops: The QP's operators. y: (m_e,) and lam_f: (m_i,) multipliers (the
+                interior point's, lam_f > 0). e: (m_e,). lo, hi: (n,). d: (m_i,).
+        """
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(lam_f))):
+            return False
+        r = ops.Et(y) + ops.Ft(lam_f)
+        r_abs = ops.Et(np.abs(y), absolute=True) + ops.Ft(lam_f, absolute=True)
+        bound = np.minimum(r * lo, r * hi).sum()
+        value = e @ y + d @ lam_f
+        size = np.abs(e * y).sum() + np.abs(d * lam_f).sum()
+        margin = 1e-9 * (size + r_abs @ np.maximum(np.abs(lo), np.abs(hi)))
+        return bool(bound - value > margin)
 
     def _newton(
         self,
@@ -271,9 +310,16 @@ class _Operators:
         qp = self.qp
         return np.bincount(qp.e_rows, self.e_vals * v[qp.e_cols], minlength=qp.m_e)
 
-    def Et(self, w: np.ndarray) -> np.ndarray:
+    def Et(self, w: np.ndarray, absolute: bool = False) -> np.ndarray:
         qp = self.qp
-        return np.bincount(qp.e_cols, self.e_vals * w[qp.e_rows], minlength=qp.n)
+        vals = np.abs(self.e_vals) if absolute else self.e_vals
+        return np.bincount(qp.e_cols, vals * w[qp.e_rows], minlength=qp.n)
+
+    def Ft(self, w: np.ndarray, absolute: bool = False) -> np.ndarray:
+        """F' w for w (m_i,); with ``absolute``, |F|' w."""
+        qp = self.qp
+        vals = np.abs(self.f_vals) if absolute else self.f_vals
+        return np.bincount(qp.f_cols, vals * w[qp.f_rows], minlength=qp.n)
 
     def G(self, v: np.ndarray) -> np.ndarray:
         qp = self.qp
@@ -283,8 +329,7 @@ class _Operators:
     def Gt(self, w: np.ndarray) -> np.ndarray:
         qp = self.qp
         n = qp.n
-        Ftw = np.bincount(qp.f_cols, self.f_vals * w[2 * n + qp.f_rows], minlength=n)
-        return w[:n] - w[n : 2 * n] + Ftw
+        return w[:n] - w[n : 2 * n] + self.Ft(w[2 * n :])
 
 
 def _step(v: np.ndarray, dv: np.ndarray, cap: float = 1.0) -> float:

@@ -12,9 +12,12 @@ Notation (N knots, the robot's sizes nx, nu, m = nu + nx)::
 Each SQP iteration linearises the defects and the foot rows (one
 ``Robot.trajectory_derivatives`` call) at the current z and solves one sparse QP in
 the new point z+ itself (not the step), so that the box bounds never change. The QP
-is solved by the banded interior point of :mod:`rt_balance.trajopt.interior_qp`;
-where that fails to converge (a QP that is infeasible, or nearly so), by proxsuite's
-sparse backend, whose verdict (primal infeasible) the SQP reports. The cost is
+is solved by the banded interior point of :mod:`rt_balance.trajopt.interior_qp`.
+Where that fails to converge (a QP that is infeasible, or nearly so), its last
+multipliers are checked as a proof of infeasibility (Farkas' lemma), and the SQP
+reports that verdict at once; without a proof, proxsuite's sparse backend solves
+the QP or judges it (primal infeasible), which takes it seconds to minutes on
+such a QP where the proof takes the interior point's 50 iterations. The cost is
 quadratic, so its Hessian (block diagonal, constant) is exact for the cost; but the
 Lagrangian's curvature from the dynamics (their second derivatives weighted by the
 multipliers, which are large here) is left out: the method is constrained
@@ -53,6 +56,10 @@ _ARMIJO = 1e-4
 """Sufficient-decrease fraction of the merit's directional derivative."""
 _MAX_BACKTRACKS = 30
 """Halvings of the step before the line search gives up."""
+_IPM_MAX_ITER = 200
+"""Newton iterations of the interior point. Most QPs take 5-20; those near the edge
+of what the robot survives (a large initial velocity, a push near the limit) take
+100-130, where proxsuite, their fallback, spends 10-25 s on each."""
 _QP_MAX_ITER = 600
 """Outer (augmented-Lagrangian) iteration limit of each proxsuite QP solve."""
 _QP_EPS = 1e-9
@@ -63,6 +70,12 @@ _MU_MIN = 1.0
 """Least l1 penalty weight of the merit."""
 _MEMORY = 4
 """Non-monotone line search: a step must improve on the worst of this many last merits."""
+_MIN_INCREMENT = 1.0 / 8.0
+"""Smallest step of the push fraction in the continuation before it gives up."""
+_STAGE_MAX_ITER = 30
+"""SQP iterations of an intermediate stage of the continuation (it only makes a guess;
+those that converge take about 10, one at the edge of what the robot survives would
+spend all of max_iter)."""
 
 
 @dataclass
@@ -251,8 +264,10 @@ class _Transcription:
             z: (N m,) the point. lin: its linearisation.
 
         Returns:
-            status: ``SOLVED``, or when the interior point fails, proxsuite's
-            status name less its ``PROXQP_`` prefix (``PRIMAL_INFEASIBLE``, ...);
+            status: ``SOLVED``; ``PRIMAL_INFEASIBLE`` when the interior point's
+            multipliers prove the QP infeasible; otherwise, when the interior
+            point fails, proxsuite's status name less its ``PROXQP_`` prefix
+            (``PRIMAL_INFEASIBLE``, ...);
             z_new: (N m,) the QP's solution; multiplier: its largest multiplier.
         """
         N, nx = self.N, self.nx
@@ -274,11 +289,15 @@ class _Transcription:
             self._c_vals[self.n :],
             self.u[self.n :],
             z,
+            max_iter=_IPM_MAX_ITER,
         )
         self.qp_iterations = ipm.iterations
+        multiplier = float(max(np.abs(ipm.y).max(), np.abs(ipm.lam).max()))
         if ipm.converged:
-            multiplier = float(max(np.abs(ipm.y).max(), np.abs(ipm.lam).max()))
             return "SOLVED", ipm.x, multiplier
+        if ipm.infeasible:
+            log.debug("interior point: its multipliers prove the QP infeasible")
+            return "PRIMAL_INFEASIBLE", ipm.x, multiplier
         log.debug("interior point did not converge in %d iterations: proxsuite", ipm.iterations)
         if not self._initialised:
             self.qp.init(self.H, self.g, self.A_eq, b, self.C, self.l, self.u)
@@ -369,9 +388,9 @@ def solve_sqp(
         half the push, before the limits are met (as conservative); MAX_ITERATIONS
         at the iteration limit with the limits met but not yet stationary; NUMERICAL_FAILURE
         when the QP solver fails otherwise. When a QP fails, or the iteration
-        limit comes before the limits are met, the problem is tried once more
-        from the solution with half the push force and half x_0. The
-        arrays are always finite.
+        limit comes before the limits are met, the problem is approached by a
+        continuation from half its push force and half x_0 (:func:`_continuation`).
+        The arrays are always finite.
 
     Raises:
         ValueError: A guess of the wrong shape or not finite, or bad settings.
@@ -400,27 +419,67 @@ def solve_sqp(
 def _continuation(
     problem: Problem, failed: TrajectoryResult, max_iter: int, tol: float, rtol: float
 ) -> TrajectoryResult:
-    """Approach a problem whose QP failed from half its push and initial state.
+    """Approach a problem whose SQP failed by a homotopy in its push and initial state.
 
     The QPs are linearised at the iterate; far from the solution one can be
-    (numerically) infeasible although the problem is not. Solving the problem with
-    half the push force and half the initial state first gives a better point.
+    infeasible although the problem is not. The problem scaled to a fraction s
+    of its push force and of its initial state is solved for s = 1/2 from the
+    naive guess (if that fails, the problem is given up), then s moves on
+    towards 1, each stage from the last stage's solution: the increment doubles
+    after a stage that ends feasible within ``_STAGE_MAX_ITER`` iterations and
+    halves after one that does not. Once
+    it falls below ``_MIN_INCREMENT`` the problem is given up at the last s
+    reached: near the edge of what the robot survives that verdict is the
+    SQP's, a statement about its iterates (the DDP warm-started from a
+    neighbour can still find a trajectory).
     """
-    push = problem.push.copy()
-    push[:, 0] *= 0.5
-    half = Problem.build(problem.robot, 0.5 * problem.x0, push, cost=problem.cost)
-    first = _sqp(half, *_guess(half, None, None), max_iter, tol, rtol)
-    if first.status is not Status.FEASIBLE:
-        return replace(
-            failed,
-            iterations=failed.iterations + first.iterations,
-            message=f"{failed.message[:-1]}; from half the push as well: {first.message}",
-        )
-    res = _sqp(problem, first.xs, first.us, max_iter, tol, rtol)
+    iterations = failed.iterations
+    reached, increment = 0.0, 0.5
+    guess: tuple[np.ndarray, np.ndarray] | None = None
+    while increment >= _MIN_INCREMENT:
+        fraction = min(1.0, reached + increment)
+        stage = problem if fraction == 1.0 else _scaled(problem, fraction)
+        stage_iter = max_iter if fraction == 1.0 else min(max_iter, _STAGE_MAX_ITER)
+        res = _sqp(stage, *(guess or _guess(stage, None, None)), stage_iter, tol, rtol)
+        iterations += res.iterations
+        met = max(res.violation.values()) <= tol
+        if res.status is Status.FEASIBLE or (res.status is Status.MAX_ITERATIONS and met):
+            if fraction == 1.0:
+                return replace(
+                    res,
+                    iterations=iterations,
+                    message=f"{res.message[:-1]}, after a continuation from half the push.",
+                )
+            reached, guess = fraction, (res.xs, res.us)
+            increment = min(2.0 * increment, 1.0 - reached)
+        else:
+            log.debug(
+                "SQP continuation: %.0f%% of the push failed (%s)", 100 * fraction, res.status
+            )
+            if guess is None:
+                break
+            increment *= 0.5
     return replace(
-        res,
-        iterations=failed.iterations + first.iterations + res.iterations,
-        message=f"{res.message[:-1]}, after solving with half the push first.",
+        failed,
+        iterations=iterations,
+        message=(
+            f"{failed.message[:-1]}; a continuation from half the push reached "
+            f"{100 * reached:.0f}% of it."
+        ),
+    )
+
+
+def _scaled(problem: Problem, fraction: float) -> Problem:
+    """The problem with ``fraction`` of its push force and of its initial state."""
+    push = problem.push.copy()
+    push[:, 0] *= fraction
+    return Problem.build(
+        problem.robot,
+        fraction * problem.x0,
+        push,
+        cost=problem.cost,
+        cop_margin=problem.cop_margin,
+        angle_margin=problem.angle_margin,
     )
 
 
