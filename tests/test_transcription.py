@@ -10,7 +10,13 @@ from rt_balance.cost import lqr
 from rt_balance.robot import Robot
 from rt_balance.trajopt.interior_qp import InteriorPointQp
 from rt_balance.trajopt.problem import Problem, Status
-from rt_balance.trajopt.transcription import _Transcription, solve_sqp
+from rt_balance.trajopt.transcription import (
+    _STALL_ALPHA,
+    _STALL_WINDOW,
+    _stalled,
+    _Transcription,
+    solve_sqp,
+)
 
 log = logging.getLogger(__name__)
 
@@ -220,6 +226,36 @@ def test_near_limit_head_push_is_found_through_an_infeasible_qp(robot):
     assert res.status is Status.FEASIBLE, res.message
     assert max(res.violation.values()) <= 3e-3
     assert time.perf_counter() - start < 30.0
+
+
+def test_stall_rule_needs_a_whole_window_of_crawling_steps():
+    tol, small = 1e-8, 0.5 * _STALL_ALPHA
+    crawl = [(small, 1.2)] * _STALL_WINDOW
+    assert _stalled(crawl, 1.15, tol)
+    assert not _stalled(crawl[1:], 1.15, tol)  # not a whole window yet
+    assert not _stalled(crawl, 1.0, tol)  # reduced by more than 10 %
+    assert not _stalled([*crawl[1:], (1.0, 1.2)], 1.15, tol)  # one full step
+    assert not _stalled(crawl, 0.5 * tol, tol)  # feasible
+
+
+def test_hopeless_start_is_given_up_within_seconds():
+    """The three-link human after an ankle impulse of -0.5 rad/s, with the library's margins.
+
+    From half the impulse the SQP reaches a point from which its steps crawl
+    (1e-3) with the violation at 1.2 and every QP nearly infeasible: it ran all
+    of its iterations there, about 20 of them in proxsuite at 10 s each (343 s).
+    """
+    from rt_balance.robot import bundled_urdf
+
+    human = Robot.from_urdf(bundled_urdf("three_link_human"))
+    x0 = np.zeros(human.nx)
+    x0[human.nq] = -0.5
+    problem = Problem.build(human, x0, (0.0, 0.0), 300, cop_margin=0.003, angle_margin=0.03)
+    start = time.perf_counter()
+    res = solve_sqp(problem, tol=3e-3, rtol=1e-4)
+    assert res.status is Status.INFEASIBLE, res.message
+    assert np.all(np.isfinite(res.xs)) and np.all(np.isfinite(res.us))
+    assert time.perf_counter() - start < 60.0
 
 
 def test_too_fast_initial_velocity_is_infeasible(robot):

@@ -72,6 +72,14 @@ _MEMORY = 4
 """Non-monotone line search: a step must improve on the worst of this many last merits."""
 _MIN_INCREMENT = 1.0 / 8.0
 """Smallest step of the push fraction in the continuation before it gives up."""
+_STALL_WINDOW = 15
+_STALL_ALPHA = 1.0 / 32.0
+_STALL_RATIO = 0.9
+"""An SQP whose last ``_STALL_WINDOW`` steps were all of length ``_STALL_ALPHA`` or less
+and left the worst violation above ``_STALL_RATIO`` of what it was is given up as
+infeasible: from a point the problem cannot be solved from (the three-link human
+after an ankle impulse of -0.5 rad/s) it crawled at steps of 1e-3 for all of
+max_iter, its QPs nearly infeasible and each taking proxsuite 10 s."""
 _STAGE_MAX_ITER = 30
 """SQP iterations of an intermediate stage of the continuation (it only makes a guess;
 those that converge take about 10, one at the edge of what the robot survives would
@@ -381,8 +389,9 @@ def solve_sqp(
     Returns:
         The trajectory with ``solver="sqp"`` and ``K`` all zeros. Its status is
         FEASIBLE when stationary (above) with every violation below ``tol``;
-        INFEASIBLE when a QP subproblem is primal infeasible or the merit cannot
-        bring the violation below ``tol`` (a statement about the linearisation at
+        INFEASIBLE when a QP subproblem is primal infeasible, the merit cannot
+        bring the violation below ``tol`` or its steps crawl without reducing it
+        (:func:`_stalled`) (a statement about the linearisation at
         the iterate: near the edge of what the robot survives it can be
         conservative), or when the iteration limit comes, from the full and from
         half the push, before the limits are met (as conservative); MAX_ITERATIONS
@@ -469,6 +478,21 @@ def _continuation(
     )
 
 
+def _stalled(crawl: list[tuple[float, float]], worst: float, tol: float) -> bool:
+    """Whether the last ``_STALL_WINDOW`` steps crawled without reducing the violation.
+
+    Args:
+        crawl: (step length, worst violation before the step) of the last steps.
+        worst: The worst violation now. tol: The violation tolerance.
+    """
+    return (
+        len(crawl) == _STALL_WINDOW
+        and worst > tol
+        and all(alpha <= _STALL_ALPHA for alpha, _ in crawl)
+        and worst > _STALL_RATIO * crawl[0][1]
+    )
+
+
 def _scaled(problem: Problem, fraction: float) -> Problem:
     """The problem with ``fraction`` of its push force and of its initial state."""
     push = problem.push.copy()
@@ -494,6 +518,7 @@ def _sqp(
     if lin is None:
         raise ValueError("the initial guess gives non-finite dynamics.")
     history = [lin]
+    crawl: list[tuple[float, float]] = []  # (alpha, worst violation) of the last steps
     status, message = Status.MAX_ITERATIONS, f"no convergence in {max_iter} SQP iterations."
     it = 0
     for it in range(1, max_iter + 1):
@@ -553,8 +578,17 @@ def _sqp(
                     f"{tol:.0e}: the line search failed at SQP iteration {it}."
                 )
             break
+        crawl = [*crawl[1 - _STALL_WINDOW :], (alpha, lin.worst)]
         z, lin = z + alpha * dz, trial
         history = [*history[1 - _MEMORY :], lin]
+        if _stalled(crawl, lin.worst, tol):
+            status = Status.INFEASIBLE
+            message = (
+                f"the violation stalls at {lin.worst:.2e}: {_STALL_WINDOW} SQP iterations of "
+                f"steps of at most {_STALL_ALPHA:g} reduced it by less than "
+                f"{100 * (1 - _STALL_RATIO):.0f}% (iteration {it})."
+            )
+            break
     xs_out, us_out = tr.unpack(z)
     return TrajectoryResult(
         xs=xs_out,
