@@ -648,52 +648,7 @@ class _Limits:
 
     def prefetch(self, pushes: list[tuple[float, int]], workers: int) -> None:
         """Find every limit of ``pushes`` ``(r, sign)`` not cached, ``workers`` at a time."""
-        todo = []
-        for r, sign in pushes:
-            cached = self._from_cache(r, sign)
-            if cached is None:
-                todo.append((r, sign))
-            else:
-                self.values[(r, sign)] = cached
-        if not todo:
-            return
-        cfg = self.cfg
-        if not cfg.compute_limits:
-            for r, s in todo:
-                self.missing.append(self.label(r, s))
-                log.info("bisection limit %s: not cached, not computed", self.label(r, s))
-            return
-        log.info(
-            "finding %d bisection limits (trajectory optimisation, %d at a time)",
-            len(todo),
-            workers,
-        )
-        start = time.perf_counter()
-        if workers > 1 and len(todo) > 1:
-            import concurrent.futures as cf
-
-            with cf.ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
-                futures = {
-                    pool.submit(_compute_limit, self.robot, r, s, cfg.bisection_tol, cfg.horizon): (
-                        r,
-                        s,
-                    )
-                    for r, s in todo
-                }
-                for fut in cf.as_completed(futures):
-                    r, s = futures[fut]
-                    try:
-                        self._store(r, s, fut.result(), start)
-                    except (ValueError, ArithmeticError) as err:
-                        self._fail(r, s, err)
-        else:
-            for r, s in todo:
-                try:
-                    value = _compute_limit(self.robot, r, s, cfg.bisection_tol, cfg.horizon)
-                except (ValueError, ArithmeticError) as err:
-                    self._fail(r, s, err)
-                else:
-                    self._store(r, s, value, start)
+        prefetch_limits([(self, r, sign) for r, sign in pushes], workers)
 
     def _fail(self, r: float, sign: int, err: Exception) -> None:
         self.missing.append(self.label(r, sign))
@@ -723,6 +678,57 @@ class _Limits:
         if (r, sign) not in self.values and self.label(r, sign) not in self.missing:
             self.prefetch([(r, sign)], 1)
         return self.values.get((r, sign))
+
+
+def prefetch_limits(requests: list[tuple[_Limits, float, int]], workers: int) -> None:
+    """Find every limit of ``requests`` ``(limits, r, sign)`` not cached, ``workers`` at a time.
+
+    The requests may belong to different models (each :class:`_Limits` its own);
+    the limits are computed in worker processes and stored, in the cache too, by
+    this one.
+    """
+    todo = []
+    for limits, r, sign in requests:
+        cached = limits._from_cache(r, sign)
+        if cached is None:
+            todo.append((limits, r, sign))
+        else:
+            limits.values[(r, sign)] = cached
+    for limits, r, sign in [t for t in todo if not t[0].cfg.compute_limits]:
+        limits.missing.append(limits.label(r, sign))
+        log.info("bisection limit %s: not cached, not computed", limits.label(r, sign))
+    todo = [t for t in todo if t[0].cfg.compute_limits]
+    if not todo:
+        return
+    log.info(
+        "finding %d bisection limits (trajectory optimisation, %d at a time)",
+        len(todo),
+        workers,
+    )
+    start = time.perf_counter()
+
+    def arguments(limits: _Limits, r: float, sign: int) -> tuple:
+        return limits.robot, r, sign, limits.cfg.bisection_tol, limits.cfg.horizon
+
+    if workers > 1 and len(todo) > 1:
+        import concurrent.futures as cf
+
+        with cf.ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+            futures = {pool.submit(_compute_limit, *arguments(*t)): t for t in todo}
+            for fut in cf.as_completed(futures):
+                limits, r, sign = futures[fut]
+                try:
+                    limits._store(r, sign, fut.result(), start)
+                except (ValueError, ArithmeticError) as err:
+                    limits._fail(r, sign, err)
+    else:
+        for limits, r, sign in todo:
+            try:
+                value = _compute_limit(*arguments(limits, r, sign))
+            except (ValueError, ArithmeticError) as err:
+                limits._fail(r, sign, err)
+            else:
+                limits._store(r, sign, value, start)
 
 
 def reproduce(

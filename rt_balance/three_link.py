@@ -216,9 +216,14 @@ class ThreeLinkConfig:
         )
 
 
-def _limit(robot: Robot, cfg: ThreeLinkConfig, horizon: int, use_cache: bool) -> dict[str, Any]:
-    """The forward head bisection limit of one model, cached like the two-link ones."""
-    from rt_balance.experiments import ExperimentConfig, _Limits
+def _limits(
+    robots: list[Robot], cfg: ThreeLinkConfig, horizon: int, use_cache: bool
+) -> dict[str, dict[str, Any]]:
+    """The forward head bisection limit of each model, found side by side.
+
+    Cached like the two-link ones (:class:`rt_balance.experiments._Limits`).
+    """
+    from rt_balance.experiments import ExperimentConfig, _Limits, prefetch_limits
 
     ecfg = replace(
         ExperimentConfig(),
@@ -226,14 +231,20 @@ def _limit(robot: Robot, cfg: ThreeLinkConfig, horizon: int, use_cache: bool) ->
         bisection_tol=cfg.bisection_tol,
         compute_limits=cfg.compute_limits,
     )
-    limits = _Limits(robot, ecfg, use_cache=use_cache)
-    value = limits.get(robot.head, 1)
+    limits = [_Limits(robot, ecfg, use_cache=use_cache) for robot in robots]
+    prefetch_limits(
+        [(lim, robot.head, 1) for lim, robot in zip(limits, robots, strict=True)],
+        workers=os.cpu_count() or 1,
+    )
     return {
-        "value": value,
-        "tol": cfg.bisection_tol,
-        "cached": limits.cached,
-        "computed_seconds": limits.computed,
-        "missing": limits.missing,
+        robot.name: {
+            "value": lim.get(robot.head, 1),
+            "tol": cfg.bisection_tol,
+            "cached": lim.cached,
+            "computed_seconds": lim.computed,
+            "missing": lim.missing,
+        }
+        for lim, robot in zip(limits, robots, strict=True)
     }
 
 
@@ -274,10 +285,8 @@ def three_link_section(
     robot = Robot.from_urdf(bundled_urdf(MODEL))
     twin = Robot.from_urdf(bundled_urdf(YARDSTICK))
     out: dict[str, Any] = {"model": _model(robot), "yardstick": _model(twin)}
-    out["bisection"] = {
-        MODEL: _limit(robot, cfg, horizon, use_cache),
-        YARDSTICK: _limit(twin, cfg, horizon, use_cache),
-    }
+    found = _limits([robot, twin], cfg, horizon, use_cache)
+    out["bisection"] = {MODEL: found[robot.name], YARDSTICK: found[twin.name]}
     bound = out["bisection"][MODEL]["value"]
 
     pushes = (
