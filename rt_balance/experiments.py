@@ -592,8 +592,10 @@ class _Limits:
     ``cache_dir()/limits.json``, like the default library: under a key made of the
     robot model's hash, the push location and direction and the horizon, with the
     tolerance it was found to, the optimiser's source digest and the date. A
-    request for a finer tolerance computes it again. The report lists the limits
-    taken from the cache and whether the optimiser's code has changed since.
+    request for a finer tolerance, or from a changed optimiser, computes it again
+    (a better solver moves the limits: 59.7 to 69.1 N at the head when the SQP
+    learnt to prove its QPs infeasible). The report lists the limits taken from
+    the cache.
     """
 
     def __init__(self, robot: Robot, cfg: ExperimentConfig, use_cache: bool = True) -> None:
@@ -632,6 +634,7 @@ class _Limits:
             and isinstance(known.get("value"), int | float)
             and isinstance(known.get("tol"), int | float)
             and known["tol"] <= self.cfg.bisection_tol
+            and known.get("code") == self.code
         ):
             return None
         self.cached.append(
@@ -640,7 +643,6 @@ class _Limits:
                 "value": float(known["value"]),
                 "tol": float(known["tol"]),
                 "computed": known.get("date"),
-                "same_optimiser_code": known.get("code") == self.code,
             }
         )
         log.info("bisection limit %s: %.2f N (cached)", self.label(r, sign), known["value"])
@@ -1354,10 +1356,7 @@ def _markdown(results: dict[str, Any]) -> str:
     if cache["cached"]:
         items = []
         for c in cache["cached"]:
-            same = "" if c["same_optimiser_code"] else ", optimiser code changed since"
-            items.append(
-                f"{c['limit']} ({c['value']:.1f} N to {c['tol']:g} N, {c['computed']}{same})"
-            )
+            items.append(f"{c['limit']} ({c['value']:.1f} N to {c['tol']:g} N, {c['computed']})")
         lines += [
             "",
             "Bisection limits taken from the cache of an earlier report for the same robot "

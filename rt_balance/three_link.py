@@ -490,8 +490,7 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
     for key in (MODEL, YARDSTICK):
         entry = bis[key]
         for c in entry["cached"]:
-            same = "" if c["same_optimiser_code"] else ", optimiser code changed since"
-            lines.append(f"`{key}` limit from the cache ({c['computed']}{same}).")
+            lines.append(f"`{key}` limit from the cache ({c['computed']}, same optimiser code).")
         if entry["missing"]:
             lines.append(f"`{key}` limit not at hand (not cached; the quick report computes none).")
         for label, sec in entry["computed_seconds"].items():
