@@ -17,7 +17,7 @@ Where that fails to converge (a QP that is infeasible, or nearly so), its last
 multipliers are checked as a proof of infeasibility (Farkas' lemma), and the SQP
 reports that verdict at once; without a proof, proxsuite's sparse backend solves
 the QP or judges it (primal infeasible), which takes it seconds to minutes on
-such a QP where the proof takes the interior point's 50 iterations. The cost is
+such a QP where the proof takes at most the interior point's own iterations. The cost is
 quadratic, so its Hessian (block diagonal, constant) is exact for the cost; but the
 Lagrangian's curvature from the dynamics (their second derivatives weighted by the
 multipliers, which are large here) is left out: the method is constrained
@@ -393,8 +393,8 @@ def solve_sqp(
         bring the violation below ``tol`` or its steps crawl without reducing it
         (:func:`_stalled`) (a statement about the linearisation at
         the iterate: near the edge of what the robot survives it can be
-        conservative), or when the iteration limit comes, from the full and from
-        half the push, before the limits are met (as conservative); MAX_ITERATIONS
+        conservative), or when the iteration limit comes before the limits are
+        met, also after the continuation (as conservative); MAX_ITERATIONS
         at the iteration limit with the limits met but not yet stationary; NUMERICAL_FAILURE
         when the QP solver fails otherwise. When a QP fails, or the iteration
         limit comes before the limits are met, the problem is approached by a
