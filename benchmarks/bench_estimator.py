@@ -79,9 +79,9 @@ def main(runs: int = 20000) -> None:
         ),
         ("IMM step (4 modes, predict + update)", measure(replay(False, PushImm), runs // 4)),
         (
-            "  of which robot._predict_many_fast (4 modes, RK4)",
+            "  of which robot._predict_many_fast (4 modes, Taylor)",
             measure(
-                lambda: robot._predict_many_fast(xs, u, ps, rs, True, xs_next, steps_jac),
+                lambda: robot._predict_many_fast(xs, u, ps, rs, "taylor", xs_next, steps_jac),
                 runs // 4,
             ),
         ),

@@ -27,12 +27,17 @@ Four further departures from the paper's filter, each measured in closed loop
 with the library controller (the 42 N head push from t = 0, the 50 N pulse and
 the 15/45/25 N sequence all fall under the paper's filter; see the README):
 
-* The prediction integrates the continuous dynamics by RK4 over T
-  (:meth:`Robot.predict_derivatives`, within 1e-9 rad of the plant) instead
-  of the optimiser's semi-implicit Euler step, which errs by 1e-4 rad and
-  3e-3 rad/s per step. The ankle force measures the ankle angle to 2e-5 rad
-  (444 N/rad against 0.01 N of noise), so that model error alone would hide
-  the push.
+* The prediction follows the continuous dynamics by a Taylor step over T
+  (:meth:`Robot.predict_derivatives`, ``"taylor"``: the jerk from the ABA
+  derivatives the covariance needs anyway; within 2e-6 rad and 7e-4 rad/s of
+  the plant along closed-loop recoveries) instead of the optimiser's
+  semi-implicit Euler step, which errs by up to 9e-3 rad and 1.5e-2 rad/s per
+  step. The ankle force measures the ankle angle to 2e-5 rad (444 N/rad
+  against 0.01 N of noise), so that model error alone would hide the push.
+  RK4 over T (``integrator="rk4"``, 1e-7 rad) costs three more ABA calls and
+  their kernels per mode, half the bank's step, and holds the same pushes
+  (the closed-loop seeds of the README: 42 N 13/14, the 50 N pulse 14/14, the
+  sequence 13/14, 55 N 13/14, 60 N 12/14 with either).
 * ``S`` is sized to what the model may still miss (1e-4 rad, 1e-3 rad/s per
   step: a push between grid points, a plant that is not exactly the model),
   not the paper's ``0.01^2``. With the paper's ``S`` every angle random-walks
@@ -87,9 +92,9 @@ re-initialisation at the onset of 7 of the 8 runs of the 42 N push and the 50 N
 pulse). Started with a push already acting (``P0``'s 20 N), the first steps
 are over-confident: the ANEES of 50 runs from a push drawn from ``P0`` is
 8-12, from the ankle force's velocity-squared terms while the push is still
-tens of newtons off. Four modes cost about four EKF steps
-(benchmarks/bench_estimator.py: 139 against 32 us in a quiet period), most of
-it the RK4 prediction's extra ABA calls.
+tens of newtons off. Four modes cost about three EKF steps
+(benchmarks/bench_estimator.py), most of it the per-mode ABA derivatives and
+the calls into them.
 
 Hardening as in :class:`~rt_balance.estimator.Ekf`: Joseph-form updates kept
 symmetric; non-finite, absurd or stuck components dropped; a component whose
@@ -118,7 +123,7 @@ from rt_balance.kalman import (
     onto_interval,
     predict_anchored,
 )
-from rt_balance.robot import Robot
+from rt_balance.robot import INTEGRATORS, Robot
 
 __all__ = ["PushImm", "PushImmSettings"]
 
@@ -132,9 +137,11 @@ class PushImmSettings:
     Attributes:
         locations: Number of grid points ``r_i``, evenly spaced on the pushed link
             from its joint to its end (>= 1).
-        rk4: Predict with :meth:`Robot.predict_derivatives` (RK4 over T, within
-            1e-9 rad of the continuous dynamics); False: the optimiser's
-            semi-implicit Euler step of eq. (2), 1e-4 rad off per step.
+        integrator: The prediction of :meth:`Robot.predict_derivatives`:
+            ``"taylor"`` (from the ABA derivatives the covariance needs anyway,
+            within 2e-6 rad of the continuous dynamics per step), ``"rk4"``
+            (1e-7 rad; three more ABA calls per mode) or ``"euler"`` (the
+            optimiser's semi-implicit step of eq. (2), up to 9e-3 rad off).
         angle_std: Process noise per step on the angles [rad].
         velocity_std: Process noise per step on the velocities [rad/s].
         push_std: Process noise per step on the push [N] (random walk).
@@ -163,7 +170,7 @@ class PushImmSettings:
     """
 
     locations: int = 4
-    rk4: bool = True
+    integrator: str = "taylor"
     angle_std: float = 1e-4
     velocity_std: float = 1e-3
     push_std: float = 1.0
@@ -206,6 +213,8 @@ class PushImmSettings:
         for prob in (self.onset_probability, self.gate_probability):
             if not 0.0 < prob < 1.0:
                 raise ValueError("PushImmSettings: probabilities must be in (0, 1).")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"PushImmSettings: integrator must be one of {INTEGRATORS}.")
         if self.force_model_std < 0.0:
             raise ValueError("PushImmSettings: force_model_std must be >= 0.")
 
@@ -356,7 +365,7 @@ class PushImm:
         ys, Ps, c, p, r = self._ys_next, self._Ps_next, self._c, self._p, self._r
         _mix_kernel(self._pi, self._mu, self._ys, self._Ps, self.r_max, c, ys, Ps, p, r)
         # Prediction (eqs. 13, 15, 16).
-        robot._predict_many_fast(ys[:, :nx], u, p, r, s.rk4, self._x_next, self._step_jac)
+        robot._predict_many_fast(ys[:, :nx], u, p, r, s.integrator, self._x_next, self._step_jac)
         # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
         _propagate_kernel(
             self._x_next,

@@ -40,6 +40,7 @@ import pinocchio as pin
 import proxsuite
 
 __all__ = [
+    "INTEGRATORS",
     "AnkleForceDerivatives",
     "Equilibrium",
     "Foot",
@@ -53,6 +54,9 @@ TIME_STEP = 0.01
 """Control period T [s] of the paper (100 Hz)."""
 
 _AXIS = np.array([0.0, -1.0, 0.0])
+
+INTEGRATORS = ("euler", "taylor", "rk4")
+"""The one-step predictions of :meth:`Robot.predict_derivatives`."""
 
 
 class RobotModelError(ValueError):
@@ -462,7 +466,7 @@ class Robot:
         """
         self._check_state(x, u, p, r)
         x_next, jac = np.empty(self.nx), np.empty((self.nx, self.nx + self.nu + 2))
-        self._step_into(x, u, p, r, False, x_next, jac)
+        self._step_into(x, u, p, r, "euler", x_next, jac)
         return self._step_record(x_next, jac)
 
     def _step_record(self, x_next: np.ndarray, jac: np.ndarray) -> StepDerivatives:
@@ -478,18 +482,21 @@ class Robot:
         u: np.ndarray,
         p: float,
         r: float,
-        rk4: bool,
+        integrator: str,
         x_next: np.ndarray,
         jac: np.ndarray,
     ) -> None:
-        """The next state (by RK4 or eq. 2) and the Euler step's Jacobians, unchecked.
+        """The next state (by one of :data:`INTEGRATORS`) and the Euler step's Jacobians, unchecked.
 
         Into ``x_next`` (nx,) and ``jac`` (nx, nx + nu + 2) ``[fx | fu | fp | fr]``.
         """
         a, jac_a = self._accel_derivatives(x, u, p, r)
         _euler_jacobian_kernel(jac_a, self.T, jac)
-        if not rk4:
+        if integrator == "euler":
             _euler_state_kernel(x, a, self.T, x_next)
+            return
+        if integrator == "taylor":
+            _taylor_state_kernel(x, a, jac_a, self.T, x_next)
             return
         nq, h = self.nq, self.T
         model, data = self.model, self.data
@@ -577,7 +584,7 @@ class Robot:
         u: np.ndarray,
         p: np.ndarray,
         r: np.ndarray,
-        rk4: bool,
+        integrator: str,
         x_next: np.ndarray,
         jac: np.ndarray,
     ) -> None:
@@ -594,13 +601,15 @@ class Robot:
         q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
         model, data, chain, k, h = self.model, self.data, self._chain, self.push_link, self.T
         ddq, jac_a, rates = self._ddq, self._scratch_jac_a, self._scratch_rates
+        rk4 = integrator == "rk4"
+        step_kernel = _taylor_step_kernel if integrator == "taylor" else _euler_step_kernel
         # Python floats: numba takes them faster than NumPy scalars.
         for j, (pj, rj) in enumerate(zip(p.tolist(), r.tolist(), strict=True)):
             x = xs[j]
             if not _torque_terms_kernel(x, u, pj, rj, chain, k, self._r_limit, q, v, tau, w):
                 self._check_many(xs, u, p, r)
             a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-            _euler_step_kernel(x, ddq, a_q, a_v, minv, w, h, jac_a, x_next[j], jac[j])
+            step_kernel(x, ddq, a_q, a_v, minv, w, h, jac_a, x_next[j], jac[j])
             if rk4:
                 xj = x_next[j]
                 for stage in range(1, 4):
@@ -652,14 +661,20 @@ class Robot:
             )
 
     def predict_derivatives_many(
-        self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray, rk4: bool = True
+        self,
+        xs: np.ndarray,
+        u: np.ndarray,
+        p: np.ndarray,
+        r: np.ndarray,
+        integrator: str = "rk4",
     ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`predict_derivatives` (or, ``rk4`` False, :meth:`step_derivatives`) at n points.
+        """:meth:`predict_derivatives` at n points.
 
         For a bank of filters sharing the torque: one check for all the points.
 
         Args:
             xs: (n, nx) states. u: (nu,) torque [N m]. p, r: (n,) pushes [N], locations [m].
+            integrator: One of :data:`INTEGRATORS`, as :meth:`predict_derivatives`.
 
         Returns:
             x_next (n, nx) and jac (n, nx, nx + nu + 2) ``[fx | fu | fp | fr]``.
@@ -668,10 +683,11 @@ class Robot:
             ValueError: A shape, a non-finite value or a push off the link.
         """
         p, r = self._check_many(xs, u, p, r)
+        _check_integrator(integrator)
         n = xs.shape[0]
         x_next, jac = np.empty((n, self.nx)), np.empty((n, self.nx, self.nx + self.nu + 2))
         for j in range(n):
-            self._step_into(xs[j], u, p[j], r[j], rk4, x_next[j], jac[j])
+            self._step_into(xs[j], u, p[j], r[j], integrator, x_next[j], jac[j])
         return x_next, jac
 
     def _check_many(
@@ -692,27 +708,44 @@ class Robot:
         return ps, rs
 
     def predict_derivatives(
-        self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        p: float = 0.0,
+        r: float = 0.0,
+        integrator: str = "rk4",
     ) -> StepDerivatives:
-        """The state one period T ahead by RK4, with the Jacobians of :meth:`step_derivatives`.
+        """The state one period T ahead, with the Jacobians of :meth:`step_derivatives`.
 
         For an estimator's prediction, whose model must match the continuous
-        dynamics rather than the optimiser's discrete eq. (2): with the torque
-        and push held over T, one classical RK4 step of T follows the continuous
-        dynamics to about 1e-9 rad and 1e-7 rad/s per step on the paper's robot
-        (its fastest motions take tenths of a second), where the semi-implicit
-        Euler step of eq. (2) is off by 1e-4 rad and 3e-3 rad/s. The ankle force
-        measures the ankle angle to 2e-5 rad (444 N/rad against 0.01 N of noise),
-        so that error would swamp what the force says about the push. The
-        Jacobians (for the covariance) stay those of the Euler step, first-order
-        accurate in T.
+        dynamics rather than the optimiser's discrete eq. (2). With the torque
+        and push held over T, on the paper's robot along closed-loop recoveries
+        (42 N and -38 N at the head, 49.7 N at r = 0.353 m; the largest error of
+        any step against the 1 kHz RK4 plant):
+
+        * ``"rk4"``: one classical RK4 step of T (three more ABA calls): 1e-7 rad
+          and 6e-6 rad/s;
+        * ``"taylor"``: the Taylor step of :func:`_taylor_state_kernel`, from the
+          ABA derivatives the Jacobians need anyway: 1.7e-6 rad and 7e-4 rad/s;
+        * ``"euler"``: the semi-implicit Euler step of eq. (2): 9e-3 rad and
+          1.5e-2 rad/s.
+
+        The ankle force measures the ankle angle to 2e-5 rad (444 N/rad against
+        0.01 N of noise), so the Euler step's error would swamp what the force
+        says about the push. The Jacobians (for the covariance) stay those of
+        the Euler step, first-order accurate in T.
+
+        Raises:
+            ValueError: A shape, a non-finite value, a push off the link or an
+                unknown integrator.
 
         Returns:
-            ``x_next`` (nx,) by RK4, ``fx``, ``fu``, ``fp``, ``fr`` as :meth:`step_derivatives`.
+            ``x_next`` (nx,), ``fx``, ``fu``, ``fp``, ``fr`` as :meth:`step_derivatives`.
         """
         self._check_state(x, u, p, r)
+        _check_integrator(integrator)
         x_next, jac = np.empty(self.nx), np.empty((self.nx, self.nx + self.nu + 2))
-        self._step_into(x, u, p, r, True, x_next, jac)
+        self._step_into(x, u, p, r, integrator, x_next, jac)
         return self._step_record(x_next, jac)
 
     # --------------------------------------------------------------- ankle force
@@ -1003,6 +1036,12 @@ class Robot:
         return Equilibrium(np.concatenate((q, np.zeros(self.nv))), u, float(p), r)
 
 
+def _check_integrator(integrator: str) -> None:
+    """Raise ValueError unless ``integrator`` is one of :data:`INTEGRATORS`."""
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"the integrator must be one of {INTEGRATORS}, got {integrator!r}.")
+
+
 def bundled_urdf(name: str) -> Path:
     """Path of a robot description shipped with the package (``urdf/<name>.urdf``)."""
     try:
@@ -1192,6 +1231,26 @@ def _euler_state_kernel(x: np.ndarray, a: np.ndarray, h: float, x_next: np.ndarr
 
 
 @numba.njit(cache=True)
+def _taylor_state_kernel(
+    x: np.ndarray, a: np.ndarray, jac_a: np.ndarray, h: float, x_next: np.ndarray
+) -> None:
+    """The Taylor step over h into ``x_next`` (nx,), from the accelerations' derivatives.
+
+    With the jerk ``j = da/dq v + da/dv a`` (``jac_a`` (nv, width) as
+    :func:`_accel_jacobian_kernel`; torque and push held): ``v+ = v + h a + h^2/2
+    j`` and ``q+ = q + h v + h^2/2 a + h^3/6 j``, so ``q+`` is exact to third
+    order and ``v+`` to second, at no extra dynamics call.
+    """
+    n = a.shape[0]
+    for i in range(n):
+        jerk = 0.0
+        for m in range(n):
+            jerk += jac_a[i, m] * x[n + m] + jac_a[i, n + m] * a[m]
+        x_next[n + i] = x[n + i] + h * a[i] + 0.5 * h * h * jerk
+        x_next[i] = x[i] + h * x[n + i] + 0.5 * h * h * a[i] + (h * h * h / 6.0) * jerk
+
+
+@numba.njit(cache=True)
 def _euler_jacobian_kernel(jac_a: np.ndarray, h: float, jac: np.ndarray) -> None:
     """The Euler step's Jacobian (nx, width) from the accelerations' ``jac_a`` (nv, width).
 
@@ -1268,6 +1327,25 @@ def _euler_step_kernel(
     _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
     _euler_jacobian_kernel(jac_a, h, jac)
     _euler_state_kernel(x, a, h, x_next)
+
+
+@numba.njit(cache=True)
+def _taylor_step_kernel(
+    x: np.ndarray,
+    a: np.ndarray,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
+    w: np.ndarray,
+    h: float,
+    jac_a: np.ndarray,
+    x_next: np.ndarray,
+    jac: np.ndarray,
+) -> None:
+    """:func:`_euler_step_kernel` with the state by :func:`_taylor_state_kernel` instead."""
+    _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
+    _euler_jacobian_kernel(jac_a, h, jac)
+    _taylor_state_kernel(x, a, jac_a, h, x_next)
 
 
 @numba.njit(cache=True)

@@ -469,7 +469,8 @@ def imm_nees_runs(runs, steps, seed=0):
     rest (angles and velocities drawn from ``P0``'s 3 mrad and 0.01 rad/s), no
     push, every location equally likely (``r`` a grid point drawn uniformly
     plus ``N(0, (spacing / 2)^2)``, the bank's prior, onto the link). Each step
-    its state moves by RK4 over T (the bank's prediction) plus the bank's
+    its state moves by RK4 over T (the bank's Taylor prediction is within
+    2e-5 rad of it) plus the bank's
     process noise ``S`` (1e-4 rad, 1e-3 rad/s), the push and its location as
     random walks of ``S`` (1 N, 0.01 m a step, ``r`` kept on the link), and it
     is measured with the paper's ``T`` (0.01 rad, 0.01 N): the bank's 0.1 N

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import rt_balance as rb
-from rt_balance.robot import RobotModelError, bundled_urdf
+from rt_balance.robot import INTEGRATORS, RobotModelError, bundled_urdf
 
 # Table I of the paper, written out independently of the URDF.
 L1, L2, LC1, LC2 = 0.661, 0.653, 0.430, 0.141
@@ -308,14 +308,15 @@ def test_non_finite_inputs(robot, bad):
 
 
 def test_prediction_follows_the_continuous_dynamics(robot):
-    """predict_derivatives (RK4 over T) against the closed-form Lagrangian integrated finely.
+    """predict_derivatives against the closed-form Lagrangian integrated finely.
 
     Random states anywhere inside the joint, velocity and torque limits: RK4
     over one 10 ms step stays within 1e-5 (along a recovery, about 1e-7), a
-    thousandth of the semi-implicit Euler step's error.
+    thousandth of the semi-implicit Euler step's error; the Taylor step's
+    angles within 2e-5 rad, a five-hundredth of Euler's, its velocities a tenth.
     """
     rng = np.random.default_rng(11)
-    err_rk4, err_euler = [], []
+    err_rk4, err_euler, err_taylor = [], [], []
     for x, u, p, r in random_points(robot, rng, 20, False):
         r = min(r, robot.head)
         fine = x.copy()
@@ -328,19 +329,27 @@ def test_prediction_follows_the_continuous_dynamics(robot):
             fine = fine + h * rate(fine + 0.5 * h * rate(fine))
         d = robot.predict_derivatives(x, u, p, r)
         err_rk4.append(np.abs(d.x_next - fine).max())
-        err_euler.append(np.abs(robot.step(x, u, p, r) - fine).max())
+        err_euler.append(np.abs(robot.step(x, u, p, r) - fine))
+        t = robot.predict_derivatives(x, u, p, r, "taylor")
+        err_taylor.append(np.abs(t.x_next - fine))
         s = robot.step_derivatives(x, u, p, r)
-        for a, b in ((d.fx, s.fx), (d.fu, s.fu), (d.fp, s.fp), (d.fr, s.fr)):
-            np.testing.assert_array_equal(a, b)
+        for pred in (d, t):
+            for a, b in ((pred.fx, s.fx), (pred.fu, s.fu), (pred.fp, s.fp), (pred.fr, s.fr)):
+                np.testing.assert_array_equal(a, b)
+    euler, taylor = np.array(err_euler).max(axis=0), np.array(err_taylor).max(axis=0)
     assert max(err_rk4) < 1e-5
-    assert max(err_rk4) < 1e-3 * max(err_euler)
+    assert max(err_rk4) < 1e-3 * euler.max()
+    nq = robot.nq
+    assert taylor[:nq].max() < 2e-5  # measured 8.9e-6 rad (Euler 7.2e-3)
+    assert taylor[:nq].max() < 2e-3 * euler[:nq].max()
+    assert taylor[nq:].max() < 0.1 * euler[nq:].max()  # 3.5e-3 against 4.6e-2 rad/s
 
 
 @pytest.mark.parametrize("name", ["two_link", "three_link_human"])
 def test_filter_fast_paths_are_the_public_methods(name):
     """The filters' allocation-free paths against the public methods.
 
-    _step_fast and the bank's _predict_many_fast (RK4 and Euler) bitwise;
+    _step_fast and the bank's _predict_many_fast (every integrator) bitwise;
     _force_fast and _force_many_fast (the centre of mass in closed form, not
     Pinocchio's centroidal derivatives) to 1e-12 of each row's largest entry
     (measured 1.5e-13 on the three-link model). Including the errors: a
@@ -365,10 +374,10 @@ def test_filter_fast_paths_are_the_public_methods(name):
     p = np.array([pt[2] for pt in points])
     r = np.minimum([pt[3] for pt in points], float(robot.lengths[robot.push_link]))
     u = points[0][1]
-    for rk4 in (True, False):
-        want = robot.predict_derivatives_many(xs, u, p, r, rk4)
+    for integrator in INTEGRATORS:
+        want = robot.predict_derivatives_many(xs, u, p, r, integrator)
         got = np.empty_like(want[0]), np.empty_like(want[1])
-        robot._predict_many_fast(xs, u, p, r, rk4, *got)
+        robot._predict_many_fast(xs, u, p, r, integrator, *got)
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a, b)
     want = robot.ankle_force_derivatives_many(xs, u, p, r)
@@ -379,7 +388,7 @@ def test_filter_fast_paths_are_the_public_methods(name):
     for fast in (robot._predict_many_fast, robot._force_many_fast):
         bad = xs.copy()
         bad[3, 1] = math.nan
-        extra = (True,) if fast == robot._predict_many_fast else ()
+        extra = ("rk4",) if fast == robot._predict_many_fast else ()
         with pytest.raises(ValueError, match="not finite"):
             fast(bad, u, p, r, *extra, *got)
         with pytest.raises(ValueError, match="off the"):
