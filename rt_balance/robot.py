@@ -602,14 +602,14 @@ class Robot:
         model, data, chain, k, h = self.model, self.data, self._chain, self.push_link, self.T
         ddq, jac_a, rates = self._ddq, self._scratch_jac_a, self._scratch_rates
         rk4 = integrator == "rk4"
-        step_kernel = _taylor_step_kernel if integrator == "taylor" else _euler_step_kernel
+        taylor = integrator == "taylor"
         # Python floats: numba takes them faster than NumPy scalars.
         for j, (pj, rj) in enumerate(zip(p.tolist(), r.tolist(), strict=True)):
             x = xs[j]
             if not _torque_terms_kernel(x, u, pj, rj, chain, k, self._r_limit, q, v, tau, w):
                 self._check_many(xs, u, p, r)
             a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-            step_kernel(x, ddq, a_q, a_v, minv, w, h, jac_a, x_next[j], jac[j])
+            _euler_step_kernel(x, ddq, a_q, a_v, minv, w, h, jac_a, x_next[j], jac[j], taylor)
             if rk4:
                 xj = x_next[j]
                 for stage in range(1, 4):
@@ -1317,35 +1317,21 @@ def _euler_step_kernel(
     jac_a: np.ndarray,
     x_next: np.ndarray,
     jac: np.ndarray,
+    taylor: bool = False,
 ) -> None:
     """Eq. (2) into ``x_next`` (nx,) and its Jacobian into ``jac`` (nx, nx + nu + 2).
 
     The accelerations' Jacobian (into ``jac_a`` (nv, nx + nu + 2), see
     :func:`_accel_jacobian_kernel`) from ABA's ``a`` (nv,) and derivatives,
-    then :func:`_euler_jacobian_kernel` and :func:`_euler_state_kernel`.
+    then :func:`_euler_jacobian_kernel` and :func:`_euler_state_kernel` (with
+    ``taylor``, :func:`_taylor_state_kernel` for the state instead).
     """
     _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
     _euler_jacobian_kernel(jac_a, h, jac)
-    _euler_state_kernel(x, a, h, x_next)
-
-
-@numba.njit(cache=True)
-def _taylor_step_kernel(
-    x: np.ndarray,
-    a: np.ndarray,
-    a_q: np.ndarray,
-    a_v: np.ndarray,
-    minv: np.ndarray,
-    w: np.ndarray,
-    h: float,
-    jac_a: np.ndarray,
-    x_next: np.ndarray,
-    jac: np.ndarray,
-) -> None:
-    """:func:`_euler_step_kernel` with the state by :func:`_taylor_state_kernel` instead."""
-    _accel_jacobian_kernel(a_q, a_v, minv, w, jac_a)
-    _euler_jacobian_kernel(jac_a, h, jac)
-    _taylor_state_kernel(x, a, jac_a, h, x_next)
+    if taylor:
+        _taylor_state_kernel(x, a, jac_a, h, x_next)
+    else:
+        _euler_state_kernel(x, a, h, x_next)
 
 
 @numba.njit(cache=True)
