@@ -54,7 +54,7 @@ import logging
 import math
 import statistics
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
@@ -226,11 +226,12 @@ class EkfSettings:
             )
 
 
-@dataclass(frozen=True, slots=True)
-class Estimate:
+class Estimate(NamedTuple):
     """The filter's output at one control step, ``y(k|k)`` and what it did.
 
-    Every array is a fresh copy and every value is finite.
+    Every array is a fresh copy and every value is finite. A named tuple (read
+    only, like the controller's :class:`~rt_balance.controllers.StepInfo`): made
+    once per 10 ms step, it costs a fourth of a frozen dataclass.
 
     Attributes:
         x: (nx,) state estimate (angles [rad], velocities [rad/s]).
@@ -562,7 +563,7 @@ class Ekf:
     ) -> Estimate:
         y = self._y.copy()
         nx = self.nx
-        return Estimate(  # positional, in the order of the fields: a third cheaper
+        return Estimate(  # positional, in the order of the fields
             y[:nx],
             float(y[nx]),
             float(y[nx + 1]),

@@ -451,7 +451,7 @@ class PushImm:
         y, var = np.empty(self.ny), np.empty(self.ny)
         _combine_kernel(self._mu, self._ys, self._Ps, y, var)
         nx = self.nx
-        return Estimate(  # positional, in the order of the fields: a third cheaper
+        return Estimate(  # positional, in the order of the fields
             y[:nx].copy(),
             float(y[nx]),
             min(max(float(y[nx + 1]), 0.0), self.r_max),

@@ -234,6 +234,7 @@ class Robot:
         self._scratch_jac_a = np.empty((n, width))
         self._scratch_rates = np.empty((4, self.nx))
         self._ddq = self.data.ddq
+        self._banks: dict[int, _Bank] = {}
         self._r_limit = float(self.lengths[self.push_link]) + 1e-12
         # Each link's mass-weighted segment (x, z) [kg m] in its own frame: its mass
         # times its centre of mass, plus the mass of the links above it times its length.
@@ -578,6 +579,28 @@ class Robot:
             jac,
         )
 
+    def _bank(self, n: int) -> _Bank:
+        """The scratch of a bank of n filters (made at the first call for that n)."""
+        bank = self._banks.get(n)
+        if bank is None:
+            bank = self._banks[n] = _Bank(self.model, n, self.nx + self.nu + 2)
+        return bank
+
+    def _bank_terms(self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray) -> _Bank:
+        """The bank's split states and torques at ``xs``, then ABA's derivatives at each.
+
+        Raises:
+            ValueError: As :meth:`_check_many`, for a non-finite value or a push off the link.
+        """
+        b = self._bank(xs.shape[0])
+        chain, k, r_limit = self._chain, self.push_link, self._r_limit
+        if not _bank_terms_kernel(xs, u, p, r, chain, k, r_limit, b.q, b.v, b.tau, b.w):
+            self._check_many(xs, u, p, r)
+        model, derivatives = self.model, pin.computeABADerivatives
+        for data, q, v, tau in b.calls:
+            derivatives(model, data, q, v, tau)
+        return b
+
     def _predict_many_fast(
         self,
         xs: np.ndarray,
@@ -592,30 +615,29 @@ class Robot:
 
         The same arithmetic, without allocation: into ``x_next`` (n, nx) and
         ``jac`` (n, nx, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and
-        ``r`` (n,) must have their shapes.
+        ``r`` (n,) must have their shapes. Each point has its own Pinocchio
+        ``Data`` (:class:`_Bank`), so one compiled call splits every state and
+        one steps them all, around one ABA-derivatives call per point.
 
         Raises:
             ValueError: As :meth:`predict_derivatives_many`, for a non-finite
                 value or a push off the link.
         """
-        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
-        model, data, chain, k, h = self.model, self.data, self._chain, self.push_link, self.T
-        ddq, jac_a, rates = self._ddq, self._scratch_jac_a, self._scratch_rates
-        rk4 = integrator == "rk4"
-        taylor = integrator == "taylor"
-        # Python floats: numba takes them faster than NumPy scalars.
+        b = self._bank_terms(xs, u, p, r)
+        h = self.T
+        _bank_step_kernel(
+            xs, b.ddq, b.a_q, b.a_v, b.minv, b.w, h, b.jac_a, x_next, jac, integrator == "taylor"
+        )
+        if integrator != "rk4":
+            return
+        model, chain, k, rates = self.model, self._chain, self.push_link, self._scratch_rates
         for j, (pj, rj) in enumerate(zip(p.tolist(), r.tolist(), strict=True)):
-            x = xs[j]
-            if not _torque_terms_kernel(x, u, pj, rj, chain, k, self._r_limit, q, v, tau, w):
-                self._check_many(xs, u, p, r)
-            a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-            _euler_step_kernel(x, ddq, a_q, a_v, minv, w, h, jac_a, x_next[j], jac[j], taylor)
-            if rk4:
-                xj = x_next[j]
-                for stage in range(1, 4):
-                    _rk4_point_kernel(x, rates, stage, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
-                    pin.aba(model, data, q, v, tau)
-                _rk4_point_kernel(x, rates, 4, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
+            data, q, v, tau = b.calls[j]
+            x, ddq, xj = xs[j], b.ddq[j], x_next[j]
+            for stage in range(1, 4):
+                _rk4_point_kernel(x, rates, stage, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
+                pin.aba(model, data, q, v, tau)
+            _rk4_point_kernel(x, rates, 4, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
 
     def _force_many_fast(
         self,
@@ -630,35 +652,18 @@ class Robot:
 
         :meth:`_force_fast` at each point: into ``f`` (n, 2) [N] and ``jac``
         (n, 2, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and ``r`` (n,)
-        must have their shapes.
+        must have their shapes. Compiled calls and Pinocchio's as
+        :meth:`_predict_many_fast`.
 
         Raises:
             ValueError: As :meth:`ankle_force_derivatives_many`, for a
                 non-finite value or a push off the link.
         """
-        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
-        model, data, chain, k = self.model, self.data, self._chain, self.push_link
-        # Python floats: numba takes them faster than NumPy scalars.
-        for j, (pj, rj) in enumerate(zip(p.tolist(), r.tolist(), strict=True)):
-            x = xs[j]
-            if not _torque_terms_kernel(x, u, pj, rj, chain, k, self._r_limit, q, v, tau, w):
-                self._check_many(xs, u, p, r)
-            a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-            _com_force_kernel(
-                q,
-                v,
-                self._ddq,
-                self._segments,
-                a_q,
-                a_v,
-                minv,
-                w,
-                pj,
-                self._weight,
-                self._scratch_jac_a,
-                f[j],
-                jac[j],
-            )
+        b = self._bank_terms(xs, u, p, r)
+        _bank_force_kernel(
+            b.q, b.v, b.ddq, self._segments, b.a_q, b.a_v, b.minv, b.w, p, self._weight,
+            b.jac_a, f, jac,
+        )  # fmt: skip
 
     def predict_derivatives_many(
         self,
@@ -1036,6 +1041,32 @@ class Robot:
         return Equilibrium(np.concatenate((q, np.zeros(self.nv))), u, float(p), r)
 
 
+class _Bank:
+    """Scratch of a bank of n filters: one Pinocchio ``Data`` per point, and its outputs.
+
+    ``q``, ``v``, ``tau`` (n, nq), ``w`` (n, nq, nq + 2) and ``jac_a`` (n, nv,
+    width) as the single-point scratch of :class:`Robot`, stacked; ``calls``
+    the per-point arguments ``(data, q[j], v[j], tau[j])`` of Pinocchio's call;
+    ``ddq``, ``a_q``, ``a_v``, ``minv`` tuples of each ``Data``'s ABA outputs
+    (views that each call overwrites in place), for the compiled loops.
+    """
+
+    def __init__(self, model: pin.Model, n: int, width: int) -> None:
+        nq = model.nq
+        datas = [model.createData() for _ in range(n)]
+        self.q, self.v, self.tau = np.empty((n, nq)), np.empty((n, nq)), np.empty((n, nq))
+        self.w = np.empty((n, nq, nq + 2))
+        self.jac_a = np.empty((n, nq, width))
+        self.calls = [(d, self.q[j], self.v[j], self.tau[j]) for j, d in enumerate(datas)]
+        zero = np.zeros(nq)
+        for d in datas:  # sizes every output, so the views below stay valid
+            pin.computeABADerivatives(model, d, zero, zero, zero)
+        self.ddq = tuple(d.ddq for d in datas)
+        self.a_q = tuple(d.ddq_dq for d in datas)
+        self.a_v = tuple(d.ddq_dv for d in datas)
+        self.minv = tuple(d.Minv for d in datas)
+
+
 def _check_integrator(integrator: str) -> None:
     """Raise ValueError unless ``integrator`` is one of :data:`INTEGRATORS`."""
     if integrator not in INTEGRATORS:
@@ -1332,6 +1363,78 @@ def _euler_step_kernel(
         _taylor_state_kernel(x, a, jac_a, h, x_next)
     else:
         _euler_state_kernel(x, a, h, x_next)
+
+
+@numba.njit(cache=True)
+def _bank_terms_kernel(
+    xs: np.ndarray,
+    u: np.ndarray,
+    p: np.ndarray,
+    r: np.ndarray,
+    chain: np.ndarray,
+    k: int,
+    r_limit: float,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+    w: np.ndarray,
+) -> bool:
+    """:func:`_torque_terms_kernel` at each of the n points ``xs`` (n, nx), ``p``, ``r`` (n,).
+
+    Into the rows of ``q``, ``v``, ``tau`` (n, nq) and ``w`` (n, nq, nq + 2);
+    True when every point passes its checks.
+    """
+    ok = True
+    for j in range(xs.shape[0]):
+        ok &= _torque_terms_kernel(
+            xs[j], u, p[j], r[j], chain, k, r_limit, q[j], v[j], tau[j], w[j]
+        )
+    return ok
+
+
+@numba.njit(cache=True)
+def _bank_step_kernel(
+    xs: np.ndarray,
+    ddq: tuple,
+    a_q: tuple,
+    a_v: tuple,
+    minv: tuple,
+    w: np.ndarray,
+    h: float,
+    jac_a: np.ndarray,
+    x_next: np.ndarray,
+    jac: np.ndarray,
+    taylor: bool,
+) -> None:
+    """:func:`_euler_step_kernel` at each point, from each point's ABA outputs (tuples of n)."""
+    for j in range(xs.shape[0]):
+        _euler_step_kernel(
+            xs[j], ddq[j], a_q[j], a_v[j], minv[j], w[j], h, jac_a[j], x_next[j], jac[j], taylor
+        )
+
+
+@numba.njit(cache=True)
+def _bank_force_kernel(
+    q: np.ndarray,
+    v: np.ndarray,
+    ddq: tuple,
+    segments: np.ndarray,
+    a_q: tuple,
+    a_v: tuple,
+    minv: tuple,
+    w: np.ndarray,
+    p: np.ndarray,
+    weight: float,
+    jac_a: np.ndarray,
+    f: np.ndarray,
+    jac: np.ndarray,
+) -> None:
+    """:func:`_com_force_kernel` at each point, from each point's ABA outputs (tuples of n)."""
+    for j in range(q.shape[0]):
+        _com_force_kernel(
+            q[j], v[j], ddq[j], segments, a_q[j], a_v[j], minv[j], w[j], p[j], weight,
+            jac_a[j], f[j], jac[j],
+        )  # fmt: skip
 
 
 @numba.njit(cache=True)
