@@ -54,13 +54,13 @@ counted. If the limits admit no torque, the joint rows are dropped first
 command keeps the torque box and puts the centre of pressure as near the sole
 as the box allows (``"infeasible"``).
 
-Cost (the step's budget is 0.5 ms p99): four Pinocchio calls (ABA derivatives
-and centroidal dynamics derivatives, at the estimate and at the end of the
-step) and the glue around them. The glue, the rows, the checks and the closed
+Cost (the step's budget is 0.5 ms p99): two Pinocchio calls (ABA derivatives,
+at the estimate and at the end of the step; the centre of mass's acceleration
+in closed form from them) and the glue around them. The glue, the rows, the checks and the closed
 form run in numba kernels: for a handful of torques each NumPy operation or
 list comprehension costs its Python overhead rather than its arithmetic, and a
 solve made dozens of them. The linearisation fills preallocated arrays
-(:class:`_Linearisation`: four Pinocchio calls, four compiled ones) and the
+(:class:`_Linearisation`: two Pinocchio calls, three compiled ones) and the
 rows are built into the QP's own; the names of the active limits are kept per
 set of limits.
 """
@@ -79,7 +79,13 @@ import numpy as np
 import pinocchio as pin
 import proxsuite
 
-from rt_balance.robot import Foot, Robot, _euler_state_kernel, _torque_terms_kernel
+from rt_balance.robot import (
+    Foot,
+    Robot,
+    _com_force_kernel,
+    _euler_state_kernel,
+    _torque_terms_kernel,
+)
 from rt_balance.trajopt.problem import F_Z_MIN
 
 __all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "joint_rows", "limit_names"]
@@ -209,8 +215,8 @@ def _foot_constants(foot: Foot, cop_margin: float) -> np.ndarray:
 class _Linearisation:
     """The ankle force and the accelerations, affine in u, at a state and at the step's end.
 
-    Preallocated arrays, filled by :meth:`at` (one solve's four Pinocchio calls
-    and four compiled calls, no NumPy array of its own made). After ``at(x,
+    Preallocated arrays, filled by :meth:`at` (one solve's two Pinocchio calls
+    and three compiled calls, no NumPy array of its own made). After ``at(x,
     u_prev, p, r, end)``:
 
     Attributes:
@@ -225,10 +231,10 @@ class _Linearisation:
             :meth:`Robot.ankle_force_derivatives` at x1 chained with
             :meth:`Robot.step_derivatives` at x give). Only with ``end``.
 
-    The force and its slope are what :meth:`Robot.ankle_force_derivatives`
-    gives, from the same Pinocchio calls (ABA derivatives, then the centroidal
-    dynamics derivatives at those accelerations) without the Jacobians in x, p
-    and r that the rows do not use.
+    The force and its slopes are what :meth:`Robot.ankle_force_derivatives`
+    gives (to about 1e-13 of each row's largest entry), from Pinocchio's ABA
+    derivatives and the centre of mass's acceleration in closed form, as the
+    filters' (:meth:`Robot._force_fast`, :func:`rt_balance.robot._com_force_kernel`).
 
     Args:
         robot: The model.
@@ -237,15 +243,17 @@ class _Linearisation:
     def __init__(self, robot: Robot) -> None:
         nq, nu = robot.nq, robot.nu
         self.robot = robot
-        self._model, self._data = robot.model, robot.data
+        self._model, self._data, self._ddq = robot.model, robot.data, robot._ddq
         self._chain, self._k, self._r_limit = robot._chain, robot.push_link, robot._r_limit
+        self._segments = robot._segments
         self._nx, self._nu = robot.nx, nu
         self._T = robot.T
         self._weight = robot.total_mass * robot.g
         self._q, self._v, self._tau = np.empty(nq), np.empty(nq), np.empty(nq)
         self._w = np.empty((nq, nq + 2))
-        self._x1, self._a1 = np.empty(robot.nx), np.empty(nq)
-        self._da = np.empty((nq, nu))
+        self._x1 = np.empty(robot.nx)
+        width = robot.nx + nu + 2
+        self._jac_a, self._jac = np.empty((nq, width)), np.empty((2, width))
         self.f0, self.du0 = np.empty(2), np.empty((2, nu))
         self.a0, self.minv0 = np.empty(nq), np.empty((nq, nu))
         self.f1, self.du1 = np.empty(2), np.empty((2, nu))
@@ -265,27 +273,24 @@ class _Linearisation:
         nx = self._nx
         if x.shape != (nx,) or u_prev.shape != (self._nu,):
             raise ValueError(f"state must have shape ({nx},) and control ({self._nu},).")
-        model, data = self._model, self._data
+        model, data, ddq = self._model, self._data, self._ddq
         q, v, tau, w = self._q, self._v, self._tau, self._w
         chain, k, r_limit = self._chain, self._k, self._r_limit
         if not _torque_terms_kernel(x, u_prev, p, r, chain, k, r_limit, q, v, tau, w):
             raise ValueError("state, control or push not finite, or the push is off the link.")
-        minv = pin.computeABADerivatives(model, data, q, v, tau)[2]
-        np.copyto(self.a0, data.ddq)
-        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, self.a0)
+        a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
         if not _start_kernel(
-            minv, h_q, h_v, h_a, data.dhg.linear, x, u_prev, self.a0, p, r, self._weight, self._T,
-            chain, k, r_limit, self.minv0, self.f0, self.du0, self._x1, q, v, tau, w, end,
+            x, u_prev, q, v, tau, w, ddq, a_q, a_v, minv, self._segments, p, r, self._weight,
+            self._T, chain, k, r_limit, self._jac_a, self._jac, self.a0, self.minv0, self.f0,
+            self.du0, self._x1, end,
         ):  # fmt: skip
             raise ValueError("the state at the end of the step is not finite.")
         if not end:
             return
         a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-        _end_accel_kernel(a_q, a_v, minv, w, self.minv0, self._T, data.ddq, self._da, self._a1)
-        _, h_q, h_v, h_a = pin.computeCentroidalDynamicsDerivatives(model, data, q, v, self._a1)
-        _force_kernel(
-            h_q, h_v, h_a, self._da, self.minv0, self._T, data.dhg.linear, p, self._weight,
-            self.f1, self.du1,
+        _end_kernel(
+            q, v, ddq, a_q, a_v, minv, w, self._segments, p, self._weight, self.minv0, self._T,
+            self._jac_a, self._jac, self.f1, self.du1,
         )  # fmt: skip
 
 
@@ -729,50 +734,18 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
-def _end_accel_kernel(
-    a_q: np.ndarray,
-    a_v: np.ndarray,
-    minv1: np.ndarray,
-    w: np.ndarray,
-    minv: np.ndarray,
-    T: float,
-    ddq: np.ndarray,
-    da: np.ndarray,
-    a1: np.ndarray,
-) -> None:
-    """``da`` (nv, nu): the total derivative in u of the accelerations at the step's end.
-
-    ``da = (a_q + M1^-1 d tau/dq) dq1/du + a_v dv1/du + M1^-1`` with Pinocchio's
-    ABA derivatives ``a_q``, ``a_v``, ``M1^-1`` at x1 (each (nv, nv)), the push's
-    ``d tau/dq`` there (the first nq columns of ``w`` (nq, nq + 2) of
-    :meth:`Robot._push_terms`) and ``dv1/du = T M^-1``, ``dq1/du = T^2 M^-1``
-    from ``minv`` (nv, nu) at the start. ABA's accelerations ``ddq`` (nv,) at
-    x1 are copied into ``a1`` (the next Pinocchio call overwrites them).
-    """
-    n, nu = minv.shape
-    for i in range(n):
-        a1[i] = ddq[i]
-    for i in range(n):
-        for c in range(nu):
-            acc = minv1[i, c]
-            for m in range(n):
-                push = 0.0
-                for j in range(n):
-                    push += minv1[i, j] * w[j, m]
-                acc += (a_q[i, m] + push) * (T * T * minv[m, c]) + a_v[i, m] * (T * minv[m, c])
-            da[i, c] = acc
-
-
-@numba.njit(cache=True)
 def _start_kernel(
-    minv: np.ndarray,
-    h_q: np.ndarray,
-    h_v: np.ndarray,
-    h_a: np.ndarray,
-    hdot: np.ndarray,
     x: np.ndarray,
     u_prev: np.ndarray,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+    w: np.ndarray,
     a: np.ndarray,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
+    segments: np.ndarray,
     p: float,
     r: float,
     weight: float,
@@ -780,37 +753,40 @@ def _start_kernel(
     chain: np.ndarray,
     k: int,
     r_limit: float,
+    jac_a: np.ndarray,
+    jac: np.ndarray,
+    a0: np.ndarray,
     minv0: np.ndarray,
     f: np.ndarray,
     du: np.ndarray,
     x1: np.ndarray,
-    q: np.ndarray,
-    v: np.ndarray,
-    tau: np.ndarray,
-    w: np.ndarray,
     end: bool,
 ) -> bool:
     """The force at the estimate x (nx,), then (``end``) the torque terms at the step's end.
 
-    ``M^-1`` (nv, nv) (Pinocchio's, overwritten by its next call) into
-    ``minv0``; the ankle force ``f`` (2,) [N] and its slope ``du`` (2, nu)
-    (:func:`_force_kernel` with the state held, from the centroidal
-    derivatives ``h_q``, ``h_v``, ``h_a`` (6, nv) and ``hdot`` (3,) [N]);
-    with ``end``, ``x1 = f(x, u_prev)`` (eq. 2, from ABA's accelerations ``a``
-    (nv,)) and at x1 the ``q``, ``v``, ``tau`` (nq,), ``w`` (nq, nq + 2) of
-    :func:`rt_balance.robot._torque_terms_kernel`.
+    From ABA's accelerations ``a`` (nv,) and derivatives at x (Pinocchio's,
+    overwritten by its next call: copied into ``a0`` and ``minv0`` (nv, nu)),
+    the ankle force ``f`` (2,) [N] and its slope ``du`` (2, nu), the columns in
+    u of :func:`rt_balance.robot._com_force_kernel`'s Jacobian (into the
+    scratch ``jac_a`` (nv, width), ``jac`` (2, width)); with ``end``, ``x1 =
+    f(x, u_prev)`` (eq. 2) and at x1 the ``q``, ``v``, ``tau`` (nq,), ``w``
+    (nq, nq + 2) of :func:`rt_balance.robot._torque_terms_kernel`.
 
     Returns:
         False if x1 is not finite (its entries' sum), else True.
     """
-    n = minv.shape[0]
+    n, nu = minv0.shape
+    _com_force_kernel(q, v, a, segments, a_q, a_v, minv, w, p, weight, jac_a, f, jac)
     for i in range(n):
-        for j in range(minv0.shape[1]):
+        a0[i] = a[i]
+        for j in range(nu):
             minv0[i, j] = minv[i, j]
-    _force_kernel(h_q, h_v, h_a, minv0, minv0, 0.0, hdot, p, weight, f, du)
+    for row in range(2):
+        for c in range(nu):
+            du[row, c] = jac[row, 2 * n + c]
     if not end:
         return True
-    _euler_state_kernel(x, a, T, x1)
+    _euler_state_kernel(x, a0, T, x1)
     total = 0.0
     for i in range(x1.shape[0]):
         total += x1[i]
@@ -821,40 +797,40 @@ def _start_kernel(
 
 
 @numba.njit(cache=True)
-def _force_kernel(
-    h_q: np.ndarray,
-    h_v: np.ndarray,
-    h_a: np.ndarray,
-    da: np.ndarray,
+def _end_kernel(
+    q: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
     minv: np.ndarray,
-    T: float,
-    hdot: np.ndarray,
+    w: np.ndarray,
+    segments: np.ndarray,
     p: float,
     weight: float,
+    minv0: np.ndarray,
+    T: float,
+    jac_a: np.ndarray,
+    jac: np.ndarray,
     f: np.ndarray,
     du: np.ndarray,
 ) -> None:
-    """The ankle force ``f`` (2,) [N] and its total derivative ``du`` (2, nu) in u, rows x, z.
+    """The ankle force ``f`` (2,) [N] at the step's end x1 and its total derivative ``du`` in u.
 
-    ``f = hdot_lin(x, z) - (p, 0) + (0, m g)`` as :meth:`Robot.ankle_force_derivatives`,
-    ``hdot`` (3,) the rate of the linear momentum [N]; ``du = df/da da + df/dq
-    dq/du + df/dv dv/du`` with Pinocchio's centroidal derivatives ``h_q``,
-    ``h_v``, ``h_a`` (6, nv), the accelerations' ``da`` (nv, nu) and the state's
-    ``dv/du = T M^-1``, ``dq/du = T^2 M^-1`` from ``minv`` (nv, nu) (T = 0:
-    the state held, at the estimate).
+    ``du = df/dq dq1/du + df/dv dv1/du + df/du`` (2, nu) at x1, from
+    :func:`rt_balance.robot._com_force_kernel` there (ABA's ``a``, ``a_q``,
+    ``a_v``, ``minv`` at x1 and the push's ``w``; scratch ``jac_a``, ``jac``)
+    and the semi-implicit Euler step's ``dv1/du = T M^-1``, ``dq1/du = T^2
+    M^-1`` from ``minv0`` (nv, nu) at the start.
     """
-    n, nu = da.shape
+    n, nu = minv0.shape
+    _com_force_kernel(q, v, a, segments, a_q, a_v, minv, w, p, weight, jac_a, f, jac)
     for row in range(2):
         for c in range(nu):
-            acc = 0.0
+            acc = jac[row, 2 * n + c]
             for m in range(n):
-                acc += h_a[2 * row, m] * da[m, c]
-            state = 0.0
-            for m in range(n):
-                state += h_q[2 * row, m] * (T * T * minv[m, c]) + h_v[2 * row, m] * (T * minv[m, c])
-            du[row, c] = acc + state
-    f[0] = hdot[0] - p
-    f[1] = hdot[2] + weight
+                acc += jac[row, m] * (T * T * minv0[m, c]) + jac[row, n + m] * (T * minv0[m, c])
+            du[row, c] = acc
 
 
 @numba.njit(cache=True)
