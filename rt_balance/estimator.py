@@ -302,7 +302,6 @@ class Ekf:
         self._T_base = self.T.copy()
         self._T_base[nq:, nq:] += self.settings.force_model_std**2 * np.eye(2)
         self._gate_mode = _GATE_MODES[self.settings.gate]
-        self._c = np.zeros(2)
         self.r_max = float(robot.lengths[robot.push_link])
         s = self.settings
         self.r_prior = 0.5 * self.r_max if s.r_prior is None else float(s.r_prior)
@@ -373,6 +372,7 @@ class Ekf:
         self._screen = SensorScreen(self.nz, self.settings.stuck_after)
         self._rejecting = False
         self._z_good = np.full(self.nz, np.nan)
+        self._c = np.zeros(2)  # the bilinear term's d2f/dp dr, kept while p is 0
         self._estimate = self._make_estimate(
             0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0, 0, False
         )

@@ -385,6 +385,29 @@ def test_joint_gate_rejects_a_spike_whole():
 # --------------------------------------------------------------- bad input
 
 
+@pytest.mark.parametrize("kind", ["ekf", "imm"])
+def test_reset_forgets_everything(kind):
+    """After reset, the same measurements give bitwise the estimates of a new filter.
+
+    (The EKF's bilinear term once kept the last push's d2f/dp dr across a reset.)
+    """
+    from rt_balance.push_imm import PushImm
+
+    make = Ekf if kind == "ekf" else PushImm
+    _, _, _, _, ests = simulate(piecewise([(0.2, 42.0, HEAD)]), 0.6, seed=3, ekf=make(ROBOT))
+    rng = np.random.default_rng(0)
+    zs = [np.concatenate((e.x[: ROBOT.nq], [0.0, ROBOT.total_mass * ROBOT.g])) for e in ests]
+    zs = [z + 0.01 * rng.standard_normal(z.size) for z in zs]
+    us = [np.array([5.0, -3.0])] * len(zs)
+    used = make(ROBOT)
+    for u, z in zip(us[:30], zs[:30], strict=True):
+        used.step(u, z)
+    used.reset()
+    fresh = make(ROBOT)
+    for u, z in zip(us, zs, strict=True):
+        np.testing.assert_array_equal(used.step(u, z).y, fresh.step(u, z).y)
+
+
 def test_bad_arguments_raise_one_clear_error():
     ekf = Ekf(ROBOT)
     with pytest.raises(ValueError, match="shape"):
