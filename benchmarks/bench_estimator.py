@@ -1,7 +1,7 @@
 """Estimator timings: one control step (predict + update, eqs. 13-20) and its parts.
 
 The paper's EKF and the controllers' default, the IMM of EKFs over push
-locations (:class:`rt_balance.push_imm.PushImm`: four modes, RK4 prediction),
+locations (:class:`rt_balance.push_imm.PushImm`: four modes, Taylor prediction),
 each with the robot's allocation-free paths it calls (the public
 ``step_derivatives`` and the others are benchmarks/bench_robot.py's).
 

@@ -184,7 +184,8 @@ class Robot:
     """A planar serial chain on a foot, with its limits, push and dynamics.
 
     Build it with :meth:`paper` or :meth:`from_urdf`. One instance keeps one
-    Pinocchio ``Data``: it is not safe to share across threads.
+    Pinocchio ``Data`` (and one per point of each filter bank, :class:`_Bank`):
+    it is not safe to share across threads.
 
     Attributes:
         model: The Pinocchio model.
@@ -225,9 +226,10 @@ class Robot:
         self._base = self.model.jointPlacements[1].translation[::2].tolist()
         # The kernels' chain: the first joint's (x, z) [m], then every link's length [m].
         self._chain = np.concatenate((self._base, self.lengths)).astype(float)
-        # Scratch of the filters' allocation-free paths (_step_fast, _force_fast and
-        # the bank's), and ABA's accelerations as a view into ``data`` (each call
-        # overwrites them in place).
+        # Scratch of the allocation-free paths (_step_fast, _force_fast,
+        # trajectory_derivatives, the torque QP's; the banks' RK4 stages use the
+        # rates), and ABA's accelerations as a view into ``data`` (each call
+        # overwrites them in place). The filter banks have their own (_Bank).
         n, width = self.nq, self.nx + self.nu + 2
         self._scratch_q, self._scratch_v, self._scratch_tau = np.empty(n), np.empty(n), np.empty(n)
         self._scratch_w = np.empty((n, n + 2))
@@ -623,6 +625,7 @@ class Robot:
             ValueError: As :meth:`predict_derivatives_many`, for a non-finite
                 value or a push off the link.
         """
+        _check_integrator(integrator)
         b = self._bank_terms(xs, u, p, r)
         h = self.T
         _bank_step_kernel(
@@ -1048,7 +1051,9 @@ class _Bank:
     width) as the single-point scratch of :class:`Robot`, stacked; ``calls``
     the per-point arguments ``(data, q[j], v[j], tau[j])`` of Pinocchio's call;
     ``ddq``, ``a_q``, ``a_v``, ``minv`` tuples of each ``Data``'s ABA outputs
-    (views that each call overwrites in place), for the compiled loops.
+    (views that each call overwrites in place), for the compiled loops. Numba
+    compiles those loops once per bank size (the tuples' length is their type):
+    about 0.5 s at the first step of a bank of a new size, then from the cache.
     """
 
     def __init__(self, model: pin.Model, n: int, width: int) -> None:

@@ -563,6 +563,37 @@ def test_push_imm_faults_stay_finite(kind):
         assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
 
 
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_push_imm_with_the_other_integrators(integrator):
+    """The bank runs with each integrator: a 42 N head push tracked within 2 N.
+
+    From 0.5 s after the onset, under the LQR (a gentle motion, where even the
+    Euler step's error is small): measured at most 0.8 N with RK4 (as with the
+    default Taylor step) and 0.6 N with Euler on seeds 1-3. The closed-loop
+    recoveries, where Euler errs by up to 9e-3 rad a step, are why the default
+    is not Euler (rt_balance/push_imm.py).
+    """
+    from rt_balance.push_imm import PushImm, PushImmSettings
+
+    imm = PushImm(ROBOT, PushImmSettings(integrator=integrator))
+    t, _xs, ps, _, ests = simulate(piecewise([(0.5, 42.0, HEAD)]), 2.0, seed=1, ekf=imm)
+    err = np.abs(np.array([e.p for e in ests]) - ps)[t >= 1.0]
+    assert all(np.all(np.isfinite(e.y)) for e in ests)
+    assert err.max() <= 2.0, err.max()
+
+
+def test_an_unknown_integrator_is_one_clear_error():
+    from rt_balance.push_imm import PushImmSettings
+
+    with pytest.raises(ValueError, match="integrator"):
+        PushImmSettings(integrator="Taylor")
+    x, u = np.zeros(ROBOT.nx), np.zeros(ROBOT.nu)
+    with pytest.raises(ValueError, match="integrator"):
+        ROBOT.predict_derivatives(x, u, 0.0, 0.3, "RK4")
+    with pytest.raises(ValueError, match="integrator"):
+        ROBOT.predict_derivatives_many(x[None], u, np.zeros(1), np.full(1, 0.3), "midpoint")
+
+
 def test_push_imm_is_generic_in_the_number_of_joints():
     from rt_balance.push_imm import PushImm
 
