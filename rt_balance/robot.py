@@ -55,6 +55,9 @@ TIME_STEP = 0.01
 
 _AXIS = np.array([0.0, -1.0, 0.0])
 
+_KNOT_CHUNK = 16
+"""Knots per bank of Pinocchio ``Data`` in :meth:`Robot.trajectory_derivatives`."""
+
 INTEGRATORS = ("euler", "taylor", "rk4")
 """The one-step predictions of :meth:`Robot.predict_derivatives`."""
 
@@ -595,8 +598,9 @@ class Robot:
             ValueError: As :meth:`_check_many`, for a non-finite value or a push off the link.
         """
         b = self._bank(xs.shape[0])
+        b.u[:] = u
         chain, k, r_limit = self._chain, self.push_link, self._r_limit
-        if not _bank_terms_kernel(xs, u, p, r, chain, k, r_limit, b.q, b.v, b.tau, b.w):
+        if not _bank_terms_kernel(xs, b.u, p, r, chain, k, r_limit, b.q, b.v, b.tau, b.w):
             self._check_many(xs, u, p, r)
         model, derivatives = self.model, pin.computeABADerivatives
         for data, q, v, tau in b.calls:
@@ -871,12 +875,15 @@ class Robot:
     ) -> TrajectoryDerivatives:
         """:meth:`step_derivatives` and :meth:`ankle_force_derivatives` at N points.
 
-        One ABA-derivative evaluation per knot and one compiled call around it (the
-        push's terms, the chain rule through ``M^-1``, eq. 2, and the ankle force
-        with the centre of mass's kinematics in closed form, as the filters'
-        :meth:`_force_fast`; it equals :meth:`ankle_force_derivatives`, which
-        uses Pinocchio's centroidal derivatives, to about 1e-13), writing into the
-        outputs. The Jacobians w.r.t. p and r are left out of the result.
+        One ABA-derivative evaluation per knot, on a :class:`_Bank` of
+        :data:`_KNOT_CHUNK` Pinocchio ``Data``: per chunk of knots one compiled
+        call splits the states and torques, one call per knot evaluates, and
+        one compiled call does the rest (the push's terms, the chain rule
+        through ``M^-1``, eq. 2, and the ankle force with the centre of mass's
+        kinematics in closed form, as the filters' :meth:`_force_fast`; it
+        equals :meth:`ankle_force_derivatives`, which uses Pinocchio's
+        centroidal derivatives, to about 1e-13), writing into the outputs. The
+        Jacobians w.r.t. p and r are left out of the result.
 
         Args:
             xs: (N, nx) states. us: (N, nu) torques [N m]. push: (N, 2) ``(p, r)``.
@@ -905,39 +912,23 @@ class Robot:
         jac = np.empty((N, nx, width))
         force = np.empty((N, 2))
         force_jac = np.empty((N, 2, width))
-        model, data, chain, link, T = self.model, self.data, self._chain, self.push_link, self.T
-        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
-        ddq, jac_a, weight, r_limit = self._ddq, self._scratch_jac_a, self._weight, self._r_limit
-        push = np.ascontiguousarray(push)
-        _torque_terms_kernel(
-            xs[0], us[0], push[0, 0], push[0, 1], chain, link, r_limit, q, v, tau, w
-        )
-        for k in range(N):
-            a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
-            _trajectory_knot_kernel(
-                k,
-                xs,
-                us,
-                push,
-                ddq,
-                a_q,
-                a_v,
-                minv,
-                self._segments,
-                chain,
-                link,
-                T,
-                weight,
-                q,
-                v,
-                tau,
-                w,
-                jac_a,
-                x_next,
-                jac,
-                force,
-                force_jac,
-            )
+        model, chain, link, T = self.model, self._chain, self.push_link, self.T
+        p, r = np.ascontiguousarray(push[:, 0]), np.ascontiguousarray(push[:, 1])
+        b = self._bank(_KNOT_CHUNK)
+        derivatives = pin.computeABADerivatives
+        for start in range(0, N, _KNOT_CHUNK):
+            stop = min(start + _KNOT_CHUNK, N)
+            # Checked above: the kernel's own checks are off (r_limit inf).
+            _bank_terms_kernel(
+                xs[start:stop], us[start:stop], p[start:stop], r[start:stop], chain, link,
+                math.inf, b.q, b.v, b.tau, b.w,
+            )  # fmt: skip
+            for data, q, v, tau in b.calls[: stop - start]:
+                derivatives(model, data, q, v, tau)
+            _trajectory_chunk_kernel(
+                start, stop - start, xs, p, b.ddq, b.a_q, b.a_v, b.minv, b.q, b.v, b.w,
+                self._segments, T, self._weight, b.jac_a, x_next, jac, force, force_jac,
+            )  # fmt: skip
         return TrajectoryDerivatives(
             x_next,
             jac[:, :, :nx],
@@ -1048,7 +1039,8 @@ class _Bank:
     """Scratch of a bank of n filters: one Pinocchio ``Data`` per point, and its outputs.
 
     ``q``, ``v``, ``tau`` (n, nq), ``w`` (n, nq, nq + 2) and ``jac_a`` (n, nv,
-    width) as the single-point scratch of :class:`Robot`, stacked; ``calls``
+    width) as the single-point scratch of :class:`Robot`, stacked, and ``u``
+    (n, nu) the points' torques (a filter bank's one torque on every row); ``calls``
     the per-point arguments ``(data, q[j], v[j], tau[j])`` of Pinocchio's call;
     ``ddq``, ``a_q``, ``a_v``, ``minv`` tuples of each ``Data``'s ABA outputs
     (views that each call overwrites in place), for the compiled loops. Numba
@@ -1060,6 +1052,7 @@ class _Bank:
         nq = model.nq
         datas = [model.createData() for _ in range(n)]
         self.q, self.v, self.tau = np.empty((n, nq)), np.empty((n, nq)), np.empty((n, nq))
+        self.u = np.empty((n, model.nv))
         self.w = np.empty((n, nq, nq + 2))
         self.jac_a = np.empty((n, nq, width))
         self.calls = [(d, self.q[j], self.v[j], self.tau[j]) for j, d in enumerate(datas)]
@@ -1373,7 +1366,7 @@ def _euler_step_kernel(
 @numba.njit(cache=True)
 def _bank_terms_kernel(
     xs: np.ndarray,
-    u: np.ndarray,
+    us: np.ndarray,
     p: np.ndarray,
     r: np.ndarray,
     chain: np.ndarray,
@@ -1384,15 +1377,15 @@ def _bank_terms_kernel(
     tau: np.ndarray,
     w: np.ndarray,
 ) -> bool:
-    """:func:`_torque_terms_kernel` at each of the n points ``xs`` (n, nx), ``p``, ``r`` (n,).
+    """:func:`_torque_terms_kernel` at each of the n points ``xs`` (n, nx), ``us`` (n, nu).
 
-    Into the rows of ``q``, ``v``, ``tau`` (n, nq) and ``w`` (n, nq, nq + 2);
-    True when every point passes its checks.
+    With the pushes ``p``, ``r`` (n,); into the rows of ``q``, ``v``, ``tau``
+    (n, nq) and ``w`` (n, nq, nq + 2); True when every point passes its checks.
     """
     ok = True
     for j in range(xs.shape[0]):
         ok &= _torque_terms_kernel(
-            xs[j], u, p[j], r[j], chain, k, r_limit, q[j], v[j], tau[j], w[j]
+            xs[j], us[j], p[j], r[j], chain, k, r_limit, q[j], v[j], tau[j], w[j]
         )
     return ok
 
@@ -1443,55 +1436,44 @@ def _bank_force_kernel(
 
 
 @numba.njit(cache=True)
-def _trajectory_knot_kernel(
-    k: int,
+def _trajectory_chunk_kernel(
+    start: int,
+    n: int,
     xs: np.ndarray,
-    us: np.ndarray,
-    push: np.ndarray,
-    a: np.ndarray,
-    a_q: np.ndarray,
-    a_v: np.ndarray,
-    minv: np.ndarray,
-    segments: np.ndarray,
-    chain: np.ndarray,
-    link: int,
-    h: float,
-    weight: float,
+    p: np.ndarray,
+    ddq: tuple,
+    a_q: tuple,
+    a_v: tuple,
+    minv: tuple,
     q: np.ndarray,
     v: np.ndarray,
-    tau: np.ndarray,
     w: np.ndarray,
+    segments: np.ndarray,
+    h: float,
+    weight: float,
     jac_a: np.ndarray,
     x_next: np.ndarray,
     jac: np.ndarray,
     force: np.ndarray,
     force_jac: np.ndarray,
 ) -> None:
-    """Knot k of :meth:`Robot.trajectory_derivatives` from its ABA derivatives.
+    """Knots ``start`` to ``start + n`` of :meth:`Robot.trajectory_derivatives`.
 
-    Eq. (2) and its Jacobian into ``x_next[k]``, ``jac[k]`` (:func:`_euler_step_kernel`),
-    the ankle force into ``force[k]``, ``force_jac[k]`` (:func:`_com_force_from_jacobian`
-    on the Euler step's ``jac_a``: the centre of mass's kinematics in closed form,
-    ``segments`` as in :func:`_com_force_kernel`),
-    then knot k+1's ``q, v, tau, w`` (:func:`_torque_terms_kernel`) for the next
-    Pinocchio calls: one compiled call a knot. ``xs`` (N, nx), ``us`` (N, nu),
-    ``push`` (N, 2); the rest as in those kernels.
+    From each knot's ABA outputs (tuples: the bank's ``Data`` i for knot
+    ``start + i``) and its split state and push terms (rows i of ``q``, ``v``
+    (n, nq), ``w`` (n, nq, nq + 2)): eq. (2) and its Jacobian into
+    ``x_next[k]``, ``jac[k]`` (:func:`_euler_step_kernel`), the ankle force into
+    ``force[k]``, ``force_jac[k]`` (:func:`_com_force_from_jacobian` on the
+    Euler step's ``jac_a``: the centre of mass's kinematics in closed form,
+    ``segments`` as in :func:`_com_force_kernel`). ``xs`` (N, nx), ``p`` (N,) [N].
     """
-    _euler_step_kernel(xs[k], a, a_q, a_v, minv, w, h, jac_a, x_next[k], jac[k])
-    _com_force_from_jacobian(q, v, a, segments, jac_a, push[k, 0], weight, force[k], force_jac[k])
-    if k + 1 < xs.shape[0]:
-        _torque_terms_kernel(
-            xs[k + 1],
-            us[k + 1],
-            push[k + 1, 0],
-            push[k + 1, 1],
-            chain,
-            link,
-            math.inf,
-            q,
-            v,
-            tau,
-            w,
+    for i in range(n):
+        k = start + i
+        _euler_step_kernel(
+            xs[k], ddq[i], a_q[i], a_v[i], minv[i], w[i], h, jac_a[i], x_next[k], jac[k]
+        )
+        _com_force_from_jacobian(
+            q[i], v[i], ddq[i], segments, jac_a[i], p[k], weight, force[k], force_jac[k]
         )
 
 
