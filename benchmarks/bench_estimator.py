@@ -1,7 +1,7 @@
 """Estimator timings: one control step (predict + update, eqs. 13-20) and its parts.
 
 The paper's EKF and the controllers' default, the IMM of EKFs over push
-locations (:class:`rt_balance.push_imm.PushImm`: four modes, Taylor prediction),
+locations (:class:`rt_balance.push_imm.PushImm`: four modes, RK4 prediction),
 each with the robot's allocation-free paths it calls (the public
 ``step_derivatives`` and the others are benchmarks/bench_robot.py's).
 
@@ -79,9 +79,9 @@ def main(runs: int = 20000) -> None:
         ),
         ("IMM step (4 modes, predict + update)", measure(replay(False, PushImm), runs // 4)),
         (
-            "  of which robot._predict_many_fast (4 modes, Taylor)",
+            "  of which robot._predict_many_fast (4 modes, RK4)",
             measure(
-                lambda: robot._predict_many_fast(xs, u, ps, rs, "taylor", xs_next, steps_jac),
+                lambda: robot._predict_many_fast(xs, u, ps, rs, "rk4", xs_next, steps_jac),
                 runs // 4,
             ),
         ),

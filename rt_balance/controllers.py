@@ -152,7 +152,7 @@ class _Base:
             instead of estimating them with the EKF.
         estimator: An estimator with ``reset()`` and ``step(u_prev, z)`` (default:
             :class:`rt_balance.push_imm.PushImm`, the EKF of section V.B run as a
-            bank over push locations with a Taylor prediction; the paper's single
+            bank over push locations with an RK4 prediction; the paper's single
             EKF, :class:`rt_balance.estimator.Ekf`, falls at the onset of the
             paper's pushes, see the README).
         qp: The torque QP (default: :class:`TorqueQP` of the robot).

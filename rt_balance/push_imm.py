@@ -27,17 +27,19 @@ Four further departures from the paper's filter, each measured in closed loop
 with the library controller (the 42 N head push from t = 0, the 50 N pulse and
 the 15/45/25 N sequence all fall under the paper's filter; see the README):
 
-* The prediction follows the continuous dynamics by a Taylor step over T
-  (:meth:`Robot.predict_derivatives`, ``"taylor"``: the jerk from the ABA
-  derivatives the covariance needs anyway; within 2e-6 rad and 7e-4 rad/s of
-  the plant along closed-loop recoveries) instead of the optimiser's
-  semi-implicit Euler step, which errs by up to 9e-3 rad and 1.5e-2 rad/s per
-  step. The ankle force measures the ankle angle to 2e-5 rad (444 N/rad
-  against 0.01 N of noise), so that model error alone would hide the push.
-  RK4 over T (``integrator="rk4"``, 1e-7 rad) costs three more ABA calls and
-  their kernels per mode, half the bank's step, and holds the same pushes
-  (the closed-loop seeds of the README: 42 N 13/14, the 50 N pulse 14/14, the
-  sequence 13/14, 55 N 13/14, 60 N 12/14 with either).
+* The prediction integrates the continuous dynamics by RK4 over T
+  (:meth:`Robot.predict_derivatives`, within 3e-7 rad and 3e-5 rad/s of the
+  plant along closed-loop recoveries) instead of the optimiser's semi-implicit
+  Euler step, which errs by up to 9e-3 rad and 4e-2 rad/s per step. The ankle
+  force measures the ankle angle to 2e-5 rad (444 N/rad against 0.01 N of
+  noise), so that model error alone would hide the push. The Taylor step
+  (``integrator="taylor"``: the jerk from the ABA derivatives the covariance
+  needs anyway, no further ABA call; a third of the bank's step cheaper) holds
+  the same pushes on the paper's robot (seeds 0-13: 42 N 13/14, the 50 N pulse
+  14/14, the sequence 13/14, 55 N 13/14, 60 N 12/14 with either), where it
+  errs by up to 7e-4 rad/s a step. On the three-link human it errs by up to
+  7e-3 rad/s, seven times ``S``'s velocity noise, and the library controller
+  fell at 5 N on 2 of 3 seeds (RK4: none).
 * ``S`` is sized to what the model may still miss (1e-4 rad, 1e-3 rad/s per
   step: a push between grid points, a plant that is not exactly the model),
   not the paper's ``0.01^2``. With the paper's ``S`` every angle random-walks
@@ -138,10 +140,12 @@ class PushImmSettings:
         locations: Number of grid points ``r_i``, evenly spaced on the pushed link
             from its joint to its end (>= 1).
         integrator: The prediction of :meth:`Robot.predict_derivatives`:
-            ``"taylor"`` (from the ABA derivatives the covariance needs anyway,
-            within 2e-6 rad of the continuous dynamics per step), ``"rk4"``
-            (1e-7 rad; three more ABA calls per mode) or ``"euler"`` (the
-            optimiser's semi-implicit step of eq. (2), up to 9e-3 rad off).
+            ``"rk4"`` (within 1e-7 rad of the continuous dynamics per step;
+            three ABA calls per mode beyond the derivatives), ``"taylor"``
+            (from the ABA derivatives alone; 2e-5 rad and 7e-3 rad/s on the
+            three-link human, too coarse there, see the module docstring) or
+            ``"euler"`` (the optimiser's semi-implicit step of eq. (2), up to
+            9e-3 rad off).
         angle_std: Process noise per step on the angles [rad].
         velocity_std: Process noise per step on the velocities [rad/s].
         push_std: Process noise per step on the push [N] (random walk).
@@ -170,7 +174,7 @@ class PushImmSettings:
     """
 
     locations: int = 4
-    integrator: str = "taylor"
+    integrator: str = "rk4"
     angle_std: float = 1e-4
     velocity_std: float = 1e-3
     push_std: float = 1.0

@@ -229,15 +229,13 @@ class Robot:
         self._base = self.model.jointPlacements[1].translation[::2].tolist()
         # The kernels' chain: the first joint's (x, z) [m], then every link's length [m].
         self._chain = np.concatenate((self._base, self.lengths)).astype(float)
-        # Scratch of the allocation-free paths (_step_fast, _force_fast,
-        # trajectory_derivatives, the torque QP's; the banks' RK4 stages use the
-        # rates), and ABA's accelerations as a view into ``data`` (each call
-        # overwrites them in place). The filter banks have their own (_Bank).
+        # Scratch of the allocation-free paths (_step_fast, _force_fast, the
+        # torque QP's), and ABA's accelerations as a view into ``data`` (each
+        # call overwrites them in place). The banks have their own (_Bank).
         n, width = self.nq, self.nx + self.nu + 2
         self._scratch_q, self._scratch_v, self._scratch_tau = np.empty(n), np.empty(n), np.empty(n)
         self._scratch_w = np.empty((n, n + 2))
         self._scratch_jac_a = np.empty((n, width))
-        self._scratch_rates = np.empty((4, self.nx))
         self._ddq = self.data.ddq
         self._banks: dict[int, _Bank] = {}
         self._r_limit = float(self.lengths[self.push_link]) + 1e-12
@@ -637,14 +635,13 @@ class Robot:
         )
         if integrator != "rk4":
             return
-        model, chain, k, rates = self.model, self._chain, self.push_link, self._scratch_rates
-        for j, (pj, rj) in enumerate(zip(p.tolist(), r.tolist(), strict=True)):
-            data, q, v, tau = b.calls[j]
-            x, ddq, xj = xs[j], b.ddq[j], x_next[j]
-            for stage in range(1, 4):
-                _rk4_point_kernel(x, rates, stage, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
-                pin.aba(model, data, q, v, tau)
-            _rk4_point_kernel(x, rates, 4, ddq, h, u, pj, rj, chain, k, q, v, tau, xj)
+        model, chain, k, aba = self.model, self._chain, self.push_link, pin.aba
+        args = (b.ddq, h, u, p, r, chain, k, b.q, b.v, b.tau, x_next)
+        for stage in range(1, 4):
+            _bank_rk4_kernel(xs, b.rates, stage, *args)
+            for data, q, v, tau in b.calls:
+                aba(model, data, q, v, tau)
+        _bank_rk4_kernel(xs, b.rates, 4, *args)
 
     def _force_many_fast(
         self,
@@ -731,16 +728,18 @@ class Robot:
 
         For an estimator's prediction, whose model must match the continuous
         dynamics rather than the optimiser's discrete eq. (2). With the torque
-        and push held over T, on the paper's robot along closed-loop recoveries
-        (42 N and -38 N at the head, 49.7 N at r = 0.353 m; the largest error of
-        any step against the 1 kHz RK4 plant):
+        and push held over T, along closed-loop recoveries (the paper's robot:
+        42 N and -38 N at the head, 49.7 N at r = 0.353 m; the three-link human:
+        20 N at the head; the largest error of any step against the 1 kHz RK4
+        plant, paper's robot | three-link human):
 
-        * ``"rk4"``: one classical RK4 step of T (three more ABA calls): 1e-7 rad
-          and 6e-6 rad/s;
+        * ``"rk4"``: one classical RK4 step of T (three more ABA calls): 1e-7 |
+          3e-7 rad and 6e-6 | 3e-5 rad/s;
         * ``"taylor"``: the Taylor step of :func:`_taylor_state_kernel`, from the
-          ABA derivatives the Jacobians need anyway: 1.7e-6 rad and 7e-4 rad/s;
-        * ``"euler"``: the semi-implicit Euler step of eq. (2): 9e-3 rad and
-          1.5e-2 rad/s.
+          ABA derivatives the Jacobians need anyway: 1.7e-6 | 1.7e-5 rad and
+          7e-4 | 7e-3 rad/s;
+        * ``"euler"``: the semi-implicit Euler step of eq. (2): 9e-3 | 5e-3 rad
+          and 1.5e-2 | 4e-2 rad/s.
 
         The ankle force measures the ankle angle to 2e-5 rad (444 N/rad against
         0.01 N of noise), so the Euler step's error would swamp what the force
@@ -1040,7 +1039,8 @@ class _Bank:
 
     ``q``, ``v``, ``tau`` (n, nq), ``w`` (n, nq, nq + 2) and ``jac_a`` (n, nv,
     width) as the single-point scratch of :class:`Robot`, stacked, and ``u``
-    (n, nu) the points' torques (a filter bank's one torque on every row); ``calls``
+    (n, nu) the points' torques (a filter bank's one torque on every row),
+    ``rates`` (n, 4, nx) the RK4 stages' rates; ``calls``
     the per-point arguments ``(data, q[j], v[j], tau[j])`` of Pinocchio's call;
     ``ddq``, ``a_q``, ``a_v``, ``minv`` tuples of each ``Data``'s ABA outputs
     (views that each call overwrites in place), for the compiled loops. Numba
@@ -1053,6 +1053,7 @@ class _Bank:
         datas = [model.createData() for _ in range(n)]
         self.q, self.v, self.tau = np.empty((n, nq)), np.empty((n, nq)), np.empty((n, nq))
         self.u = np.empty((n, model.nv))
+        self.rates = np.empty((n, 4, 2 * model.nv))
         self.w = np.empty((n, nq, nq + 2))
         self.jac_a = np.empty((n, nq, width))
         self.calls = [(d, self.q[j], self.v[j], self.tau[j]) for j, d in enumerate(datas)]
@@ -1409,6 +1410,36 @@ def _bank_step_kernel(
         _euler_step_kernel(
             xs[j], ddq[j], a_q[j], a_v[j], minv[j], w[j], h, jac_a[j], x_next[j], jac[j], taylor
         )
+
+
+@numba.njit(cache=True)
+def _bank_rk4_kernel(
+    xs: np.ndarray,
+    rates: np.ndarray,
+    stage: int,
+    ddq: tuple,
+    h: float,
+    u: np.ndarray,
+    p: np.ndarray,
+    r: np.ndarray,
+    chain: np.ndarray,
+    k: int,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+    x_next: np.ndarray,
+) -> None:
+    """:func:`_rk4_point_kernel` at each point: RK4 stage ``stage`` of every point's step.
+
+    ``rates`` (n, 4, nx), the rows of ``q``, ``v``, ``tau`` (n, nq) and of
+    ``x_next`` (n, nx) per point, each point's ABA accelerations in ``ddq``
+    (a tuple of n).
+    """
+    for j in range(xs.shape[0]):
+        _rk4_point_kernel(
+            xs[j], rates[j], stage, ddq[j], h, u, p[j], r[j], chain, k, q[j], v[j], tau[j],
+            x_next[j],
+        )  # fmt: skip
 
 
 @numba.njit(cache=True)

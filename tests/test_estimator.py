@@ -492,8 +492,7 @@ def imm_nees_runs(runs, steps, seed=0):
     rest (angles and velocities drawn from ``P0``'s 3 mrad and 0.01 rad/s), no
     push, every location equally likely (``r`` a grid point drawn uniformly
     plus ``N(0, (spacing / 2)^2)``, the bank's prior, onto the link). Each step
-    its state moves by RK4 over T (the bank's Taylor prediction is within
-    2e-5 rad of it) plus the bank's
+    its state moves by RK4 over T (the bank's prediction) plus the bank's
     process noise ``S`` (1e-4 rad, 1e-3 rad/s), the push and its location as
     random walks of ``S`` (1 N, 0.01 m a step, ``r`` kept on the link), and it
     is measured with the paper's ``T`` (0.01 rad, 0.01 N): the bank's 0.1 N
@@ -563,15 +562,16 @@ def test_push_imm_faults_stay_finite(kind):
         assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
 
 
-@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+@pytest.mark.parametrize("integrator", ["taylor", "euler"])
 def test_push_imm_with_the_other_integrators(integrator):
     """The bank runs with each integrator: a 42 N head push tracked within 2 N.
 
     From 0.5 s after the onset, under the LQR (a gentle motion, where even the
-    Euler step's error is small): measured at most 0.8 N with RK4 (as with the
-    default Taylor step) and 0.6 N with Euler on seeds 1-3. The closed-loop
-    recoveries, where Euler errs by up to 9e-3 rad a step, are why the default
-    is not Euler (rt_balance/push_imm.py).
+    Euler step's error is small): measured at most 0.8 N with Taylor (as with
+    the default RK4) and 0.6 N with Euler on seeds 1-3. The closed-loop
+    recoveries, where Euler errs by up to 9e-3 rad a step and Taylor by 7e-3
+    rad/s on the three-link human, are why the default is RK4
+    (rt_balance/push_imm.py).
     """
     from rt_balance.push_imm import PushImm, PushImmSettings
 
