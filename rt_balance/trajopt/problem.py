@@ -248,9 +248,8 @@ class Problem:
         ``velocity`` [rad/s], ``foot`` [N m or N].
         """
         nq = self.robot.nq
-        step_force = [self.robot.step_and_force(xs[k], us[k], *self.push[k]) for k in range(self.N)]
-        x_next = np.array([x for x, _ in step_force])
-        force = np.array([f for _, f in step_force])
+        d = self.robot.trajectory_derivatives(xs[: self.N], us, self.push)
+        x_next, force = d.x_next, d.force
         dyn = float(np.abs(xs[1:] - x_next).max())
         torque = float(np.maximum(np.abs(us) - self.u_max, 0.0).max())
         over = np.maximum(xs[1:] - self.x_upper, self.x_lower - xs[1:]).clip(min=0.0)
