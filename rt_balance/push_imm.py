@@ -23,7 +23,7 @@ probabilities ``mu_i`` come from the innovations' likelihoods. Notation::
     mu_j(k) ~ likelihood_j(z(k))^w sum_i pi_ij mu_i(k-1),  w = min(1, s^2 / locate^2)
     output:  y = sum_j mu_j y_j
 
-Four further departures from the paper's filter, each measured in closed loop
+Five further departures from the paper's filter, each measured in closed loop
 with the library controller (the 42 N head push from t = 0, the 50 N pulse and
 the 15/45/25 N sequence all fall under the paper's filter; see the README):
 
@@ -50,6 +50,27 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   0.05 N the library controller lost the 50 N head pulse on 4 of 14 seeds and
   the 55 N head push on 2 of 6; with 0.1 N both hold on every seed (0.2 N
   loses the 60 N push).
+* The force rows are second-order in the angles (the second-order filter of
+  Gelb's *Applied Optimal Estimation*, 6.1, on the angle block): each mode
+  predicts the force as ``f(y) + tr(C_i P_qq) / 2`` and adds
+  ``tr(C_i P_qq C_k P_qq) / 2`` to its noise, ``C_i`` the Hessian of ``f_i``
+  in the angles at the unpushed equilibrium (:meth:`Robot.ankle_force_hessian`)
+  and ``P_qq`` the mode's predicted angle covariance. With three joints the
+  two force components see two combinations of the angles, the third is
+  known to the angle sensors' 0.01 rad, and the knee's bend lowers the
+  centre of mass quadratically (``d2 f_z / d q_knee^2`` is -1.0e4 N/rad^2
+  on the three-link human, -890 N/rad^2 the largest on the paper's robot),
+  so the first-order filter took that drop of ``f_z`` for motion: with the
+  three-link human's default library, seeds 0-11, the library controller
+  held 38 of 84 runs (head pushes of 5, 10, 20, 30, -10 and -20 N and
+  20 N at 0.4 m), 63 with these terms. On the paper's robot they change
+  nothing measurable (139 and 140 of 160 runs: 42, 55, 60 and -30 N at the
+  head, the 50 N pulse, the sequence, 45 and -35 N at 0.353 m, seeds
+  0-19). The velocity block too (the centripetal terms) gave 70 of 84 on
+  the three-link human but 101 of 160 on the paper's robot, and is left
+  out: one step after an onset the push variance opened there (30 N) has
+  spread into the velocities (about 0.15 rad/s), which makes that term
+  about 0.7 N, more than the allowance, on a heuristic variance.
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
   squared exceeds the ``onset_probability`` chi-square quantile, or a
   component would fail the gate, the update is redone with the push variance
@@ -154,6 +175,9 @@ class PushImmSettings:
         angle_noise: Measurement noise of the angles [rad] (the paper's 0.01).
         force_noise: Measurement noise of the ankle force [N] (the paper's 0.01).
         force_model_std: Linearisation allowance added to the force rows [N].
+        angle_curvature: Correct the predicted ankle force, and its variance,
+            for the force's curvature in the joint angles (second-order
+            filter; module docstring).
         initial_std: Standard deviations of ``P0`` for (angles [rad],
             velocities [rad/s], push [N]).
         switch: Probability per step of leaving a mode (IMM transition matrix).
@@ -182,6 +206,7 @@ class PushImmSettings:
     angle_noise: float = 0.01
     force_noise: float = 0.01
     force_model_std: float = 0.1
+    angle_curvature: bool = True
     initial_std: tuple[float, float, float] = (0.003, 0.01, 20.0)
     switch: float = 0.01
     mode_floor: float = 1e-4
@@ -257,6 +282,11 @@ class PushImm:
         )
         force_var = s.force_noise**2 + s.force_model_std**2
         self.T = np.diag(np.concatenate((np.full(nq, s.angle_noise**2), [force_var] * 2)))
+        # The force's curvature in the angles (2, nq, nq), at the unpushed equilibrium.
+        self._curvature = np.zeros((2, nq, nq))
+        if s.angle_curvature:
+            upright = robot.equilibrium(0.0)
+            self._curvature[:] = robot.ankle_force_hessian(upright.x, upright.u)[:, :nq, :nq]
         q0, v0, p0 = s.initial_std
         self.P0 = np.diag(
             np.concatenate((np.full(nq, q0), np.full(nx - nq, v0), [p0, 0.5 * spacing])) ** 2
@@ -397,6 +427,7 @@ class PushImm:
             usable,
             self._Hs,
             self.T,
+            self._curvature,
             c,
             self._gate1,
             self._onset,
@@ -572,16 +603,18 @@ def _propagate_kernel(
 
 @numba.njit(cache=True)
 def _nis_kernel(
-    Ps: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray
+    Ps: np.ndarray, H: np.ndarray, Ts: np.ndarray, e: np.ndarray, idx: np.ndarray
 ) -> float:
     """The smallest normalised innovation squared of the modes on the components ``idx``.
+
+    ``Ts`` (n, nz, nz): each mode's measurement noise.
 
     A mode whose innovation covariance is not positive definite counts as ``inf``.
     """
     best = math.inf
     eu = np.empty((idx.size, 1))
     for j in range(Ps.shape[0]):
-        _, Sn = innovation_covariance(Ps[j], H[j], T, idx)
+        _, Sn = innovation_covariance(Ps[j], H[j], Ts[j], idx)
         L, ok = cholesky(Sn)
         if ok:
             for k in range(idx.size):
@@ -599,7 +632,7 @@ def _gate_kernel(
     c: np.ndarray,
     Ps: np.ndarray,
     H: np.ndarray,
-    T: np.ndarray,
+    Ts: np.ndarray,
     e: np.ndarray,
     idx: np.ndarray,
     gate1: float,
@@ -626,7 +659,7 @@ def _gate_kernel(
                 for a in range(ny):
                     hp += H[j, i, a] * Ps[j, a, b]
                 quad += hp * H[j, i, b]
-            s_mix += c[j] * (quad + T[i, i] + d * d)
+            s_mix += c[j] * (quad + Ts[j, i, i] + d * d)
         gated[i] = e_mix * e_mix > gate1 * s_mix
 
 
@@ -635,7 +668,7 @@ def _update_kernel(
     ys: np.ndarray,
     Ps: np.ndarray,
     H: np.ndarray,
-    T: np.ndarray,
+    Ts: np.ndarray,
     e: np.ndarray,
     idx: np.ndarray,
     c: np.ndarray,
@@ -647,7 +680,8 @@ def _update_kernel(
     """Eqs. (17)-(20) per mode on the components ``idx``, ``r`` onto the link, and ``mu``.
 
     In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny): the Joseph form
-    ``(I - K H) P (I - K H)' + K T K'``, symmetrised; ``r`` projected onto
+    ``(I - K H) P (I - K H)' + K T K'`` (``T = Ts[j]`` (nz, nz), the mode's
+    measurement noise), symmetrised; ``r`` projected onto
     ``[0, r_max]`` along each covariance (the estimate projection of
     constrained Kalman filtering, as the EKF's). The mode probabilities ``mu``
     (n,) come from ``c`` and the innovations' likelihoods raised to the
@@ -663,7 +697,7 @@ def _update_kernel(
     for j in range(n):
         P = Ps[j]
         if idx.size:
-            y, P, nis, logdet = joseph_update(ys[j], P, H[j], T, e[j], idx)
+            y, P, nis, logdet = joseph_update(ys[j], P, H[j], Ts[j], e[j], idx)
             if not math.isfinite(nis):
                 return math.nan
             ys[j] = y
@@ -694,6 +728,7 @@ def _update_all_kernel(
     usable: np.ndarray,
     H: np.ndarray,
     T: np.ndarray,
+    curvature: np.ndarray,
     c: np.ndarray,
     gate1: float,
     onset: float,
@@ -715,7 +750,11 @@ def _update_all_kernel(
 
     ``H`` (n, nz, ny) takes the force rows of ``force_jac`` (n, 2, nx + nu +
     2) ``[df/dx | df/du | df/dp | df/dr]``; the innovations are ``z - (q,
-    f)`` (f (n, 2) [N]), 0 where not ``usable`` (nz,) bool. An onset (the
+    f + df)`` (f (n, 2) [N]), 0 where not ``usable`` (nz,) bool, and each
+    mode's noise is ``T`` (nz, nz) plus ``dT`` on the force rows: the
+    second-order terms of the force's ``curvature`` (2, nq, nq) ``C_i`` in
+    the angles, ``df_i = tr(C_i P_qq) / 2`` and ``dT_ik = tr(C_i P_qq C_k
+    P_qq) / 2`` (``P_qq`` the mode's predicted angle covariance). An onset (the
     best mode's NIS above ``onset``, or a component failing the gate ``gate1``,
     :func:`_gate_kernel`) adds ``onset_var`` [N^2] to every mode's push
     variance and gates again, and the likelihoods leave the mode probabilities
@@ -741,21 +780,36 @@ def _update_all_kernel(
     nx, nq = ny - 2, nz - 2
     width = force_jac.shape[2]
     e = np.empty((n, nz))
+    Ts = np.empty((n, nz, nz))
+    CP = np.empty((2, nq, nq))
+    df = np.empty(2)
     for j in range(n):
         for row in range(2):
             for b in range(nx):
                 H[j, nq + row, b] = force_jac[j, row, b]
             H[j, nq + row, nx] = force_jac[j, row, width - 2]
             H[j, nq + row, nx + 1] = force_jac[j, row, width - 1]
+        Ts[j] = T
+        for row in range(2):
+            for a in range(nq):
+                for b in range(nq):
+                    acc = 0.0
+                    for k in range(nq):
+                        acc += curvature[row, a, k] * Ps[j, k, b]
+                    CP[row, a, b] = acc
+            df[row] = 0.5 * np.trace(CP[row])
+        for row in range(2):
+            for col in range(2):
+                Ts[j, nq + row, nq + col] += 0.5 * np.sum(CP[row] * CP[col].T)
         for i in range(nz):
             if usable[i]:
-                e[j, i] = z[i] - (ys[j, i] if i < nq else f[j, i - nq])
+                e[j, i] = z[i] - (ys[j, i] if i < nq else f[j, i - nq] + df[i - nq])
             else:
                 e[j, i] = 0.0
     idx = np.flatnonzero(usable)
-    best = _nis_kernel(Ps, H, T, e, idx) if idx.size else 0.0
+    best = _nis_kernel(Ps, H, Ts, e, idx) if idx.size else 0.0
     gated_mask = np.zeros(nz, dtype=np.bool_)
-    _gate_kernel(c, Ps, H, T, e, idx, gate1, gated_mask)
+    _gate_kernel(c, Ps, H, Ts, e, idx, gate1, gated_mask)
     first_gated = 0
     for i in range(nz):
         first_gated += gated_mask[i]
@@ -763,7 +817,7 @@ def _update_all_kernel(
         for j in range(n):
             Ps[j, nx, nx] += onset_var
         gated_mask[:] = False
-        _gate_kernel(c, Ps, H, T, e, idx, gate1, gated_mask)
+        _gate_kernel(c, Ps, H, Ts, e, idx, gate1, gated_mask)
     gated = 0
     for i in range(nz):
         used[i] = usable[i] and not gated_mask[i]
@@ -773,7 +827,7 @@ def _update_all_kernel(
     # prior spreads (the largest df/dp wins), not by the location: they wait.
     locate_now = math.inf if best > onset or first_gated else locate**2
     nis = _update_kernel(
-        ys, Ps, H, T, e, np.flatnonzero(used), c, r_max, mode_floor, locate_now, mu
+        ys, Ps, H, Ts, e, np.flatnonzero(used), c, r_max, mode_floor, locate_now, mu
     )
     if not math.isfinite(nis):
         return _SINGULAR, nis, gated, best, first_gated

@@ -58,6 +58,9 @@ _AXIS = np.array([0.0, -1.0, 0.0])
 _KNOT_CHUNK = 16
 """Knots per bank of Pinocchio ``Data`` in :meth:`Robot.trajectory_derivatives`."""
 
+_HESSIAN_STEP = 1e-5
+"""Central-difference step of :meth:`Robot.ankle_force_hessian` [rad, rad/s]."""
+
 INTEGRATORS = ("euler", "taylor", "rk4")
 """The one-step predictions of :meth:`Robot.predict_derivatives`."""
 
@@ -834,6 +837,27 @@ class Robot:
         for j in range(n):
             self._force_into(xs[j], u, p[j], r[j], f[j], jac[j])
         return f, jac
+
+    def ankle_force_hessian(
+        self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0
+    ) -> np.ndarray:
+        """Second derivatives of the ankle force w.r.t. the state, (2, nx, nx) [N per unit^2].
+
+        Central differences (step :data:`_HESSIAN_STEP`) of the analytic
+        Jacobian of :meth:`ankle_force_derivatives`, symmetrised; ``[i]`` is the
+        Hessian of ``f_x`` (i = 0) or ``f_z`` (i = 1). The force is quadratic in
+        the velocities, so that block is exact to rounding.
+        """
+        self._check_state(x, u, p, r)
+        nx = self.nx
+        hessian = np.empty((2, nx, nx))
+        for j in range(nx):
+            dx = np.zeros(nx)
+            dx[j] = _HESSIAN_STEP
+            ahead = self.ankle_force_derivatives(x + dx, u, p, r).dx
+            behind = self.ankle_force_derivatives(x - dx, u, p, r).dx
+            hessian[:, :, j] = (ahead - behind) / (2.0 * _HESSIAN_STEP)
+        return 0.5 * (hessian + hessian.transpose(0, 2, 1))
 
     def step_and_force(
         self, x: np.ndarray, u: np.ndarray, p: float = 0.0, r: float = 0.0

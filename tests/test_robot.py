@@ -175,6 +175,31 @@ def test_ankle_force_jacobians(robot, near_limits):
         assert_jacobian(d.dr, central_difference(lambda z: f(x, u, p, z[0]), r), "dr")
 
 
+def test_ankle_force_hessian_matches_the_closed_form(robot):
+    """Second differences of the closed-form Newton force (no Pinocchio), step 1e-4.
+
+    Their own error is about 1e-5 N per unit^2 (rounding over h^2), against
+    Hessian entries up to about 900 (the ankle angle's in f_z).
+    """
+    rng = np.random.default_rng(8)
+    h = 1e-4
+    for x, u, p, r in random_points(robot, rng, 8):
+        hessian = robot.ankle_force_hessian(x, u, p, r)
+        assert hessian.shape == (2, 4, 4)
+        np.testing.assert_array_equal(hessian, hessian.transpose(0, 2, 1))
+        expected = np.empty_like(hessian)
+        for i in range(4):
+            for j in range(4):
+                di, dj = h * np.eye(4)[i], h * np.eye(4)[j]
+                expected[:, i, j] = (
+                    lagrangian_ankle_force(x + di + dj, u, p, r)
+                    - lagrangian_ankle_force(x + di - dj, u, p, r)
+                    - lagrangian_ankle_force(x - di + dj, u, p, r)
+                    + lagrangian_ankle_force(x - di - dj, u, p, r)
+                ) / (4 * h * h)
+        np.testing.assert_allclose(hessian, expected, atol=1e-3)
+
+
 def test_ankle_force_is_affine_in_u(robot):
     rng = np.random.default_rng(7)
     for x, u, p, r in random_points(robot, rng, 10):
