@@ -51,16 +51,17 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   the 55 N head push on 2 of 6; with 0.1 N both hold on every seed (0.2 N
   loses the 60 N push).
 * The force rows are second-order in the angles (the second-order filter of
-  Gelb's *Applied Optimal Estimation*, 6.1, on the angle block): each mode
+  Gelb's *Applied Optimal Estimation*, ch. 6, on the angle block): each mode
   predicts the force as ``f(y) + tr(C_i P_qq) / 2`` and adds
   ``tr(C_i P_qq C_k P_qq) / 2`` to its noise, ``C_i`` the Hessian of ``f_i``
   in the angles at the unpushed equilibrium (:meth:`Robot.ankle_force_hessian`)
   and ``P_qq`` the mode's predicted angle covariance. With three joints the
   two force components see two combinations of the angles, the third is
-  known to the angle sensors' 0.01 rad, and the knee's bend lowers the
-  centre of mass quadratically (``d2 f_z / d q_knee^2`` is -1.0e4 N/rad^2
-  on the three-link human, -890 N/rad^2 the largest on the paper's robot),
-  so the first-order filter took that drop of ``f_z`` for motion: with the
+  known to the angle sensors' 0.01 rad, and at fixed torques a bent knee
+  drops the centre of mass with an acceleration quadratic in the bend
+  (``d2 f_z / d q_knee^2`` is -1.0e4 N/rad^2 on the three-link human,
+  -890 N/rad^2 the largest on the paper's robot), so the first-order filter
+  took that drop of ``f_z`` for motion: with the
   three-link human's default library, seeds 0-11, the library controller
   held 38 of 84 runs (head pushes of 5, 10, 20, 30, -10 and -20 N and
   20 N at 0.4 m), 63 with these terms. On the paper's robot they change
@@ -642,7 +643,7 @@ def _gate_kernel(
 
     Each component alone, ``e_mix_i^2 > gate1 s_mix_i`` with the mixture's
     innovation ``e_mix = sum_j c_j e_j`` and variance ``s_mix = sum_j c_j
-    (H_j P_j H_j' + T + (e_j - e_mix)^2)_ii`` (c: the predicted mode
+    (H_j P_j H_j' + T_j + (e_j - e_mix)^2)_ii`` (c: the predicted mode
     probabilities; Ps, H, e: the modes' (n, ny, ny), (n, nz, ny), (n, nz)).
     """
     n, ny = Ps.shape[0], Ps.shape[1]

@@ -137,9 +137,10 @@ def test_library_controller_stands_under_small_head_pushes(
     """The IMM's second-order force terms keep the three-link controller standing.
 
     With three joints the two ankle-force components see two combinations of
-    the angles; the knee's bend lowers the centre of mass quadratically
-    (1e4 N/rad^2 in f_z), and without the angle-curvature terms the filter
-    read that as motion: 10 of these 16 runs held, against 14 with them.
+    the angles; at fixed torques a bent knee drops the centre of mass with an
+    acceleration quadratic in the bend (1e4 N/rad^2 in f_z), and without the
+    angle-curvature terms the filter read that as motion: 10 of these 16 runs
+    held, against 14 with them.
     """
     from rt_balance.controllers import BalanceController
     from rt_balance.experiments import simulate
