@@ -21,7 +21,7 @@ from enum import StrEnum
 import numpy as np
 
 from rt_balance.cost import Cost, lqr
-from rt_balance.robot import Robot
+from rt_balance.robot import Equilibrium, Robot
 
 __all__ = ["COP_MARGIN", "F_Z_MIN", "PathConstraints", "Problem", "Status", "TrajectoryResult"]
 
@@ -170,18 +170,17 @@ class Problem:
                 f"push must be (p, r) or an (N, 2) profile, got shape {profile.shape}."
             )
         cost = cost or Cost.paper(robot)
-        cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+        cache: dict[tuple[float, float], Equilibrium] = {}
         x_d, u_d = [], []
         for p, r in [*profile, profile[-1]]:
             key = (float(p), float(r))
             if key not in cache:
                 robot.check_push(*key)
-                eq = robot.equilibrium(*key)
-                cache[key] = (eq.x, eq.u)
-            x_d.append(cache[key][0])
-            u_d.append(cache[key][1])
+                cache[key] = robot.equilibrium(*key)
+            x_d.append(cache[key].x)
+            u_d.append(cache[key].u)
         p_last, r_last = profile[-1]
-        P = lqr(robot, robot.equilibrium(float(p_last), float(r_last)), cost).P
+        P = lqr(robot, cache[(float(p_last), float(r_last))], cost).P
         problem = cls(
             robot, x0, profile, cost, np.array(x_d), np.array(u_d), P, cop_margin, angle_margin
         )
