@@ -33,10 +33,9 @@ its own benchmark and budget). Every timed run sits inside
 that still ran while timing are counted, with their longest pause.
 
 ``--model`` takes a bundled robot as ``rt-balance run --model`` does. Its
-library: ``--library``, else the default library ``rt-balance run`` loads,
-else (three-link model) the one of the report's three-link section
-(:func:`rt_balance.three_link.three_link_library`), else a small stand-in
-built here in seconds: the optimal constant head pushes from rest every 10 N
+library: ``--library``, else the default library ``rt-balance run`` loads
+(the report's three-link section uses that one too), else (three-link model)
+a small stand-in built here in seconds: the optimal constant head pushes from rest every 10 N
 from -20 to 40 N (:func:`rt_balance.squat.squat_trajectories`), each region
 reaching half-way to its neighbours. The step's cost hardly depends on the
 library's size (one row of blends is searched), but the table says which
@@ -247,9 +246,6 @@ def load_library(robot: rb.Robot, model: str, path: str | None) -> tuple[Traject
     if found is not None:
         return TrajectoryLibrary.load(found, robot), str(found)
     if model == three_link.MODEL:
-        library, found = three_link.three_link_library(robot, build=False)
-        if library is not None:
-            return library, str(found)
         t0 = time.perf_counter()
         library = stand_in_library(robot)
         return library, f"a stand-in built here in {time.perf_counter() - t0:.1f} s"

@@ -11,7 +11,8 @@ same chain mass and height), the section measures:
 * the squat strategy (:mod:`rt_balance.squat`): the optimal trajectories for
   growing head pushes, how far they bend the knee, with joint-angle plots and
   stick-figure frames;
-* the three-link default library (:func:`library_settings`), its build time,
+* the three-link default library (the model's :meth:`TrajectoryLibrary.default`,
+  which ``rt-balance run --model three_link_human`` loads), its build time,
   and the largest constant head push the library controller holds with the EKF
   (and with the true state) on the simulated robot;
 * the controller's step time (p50, p99) on the three-link model.
@@ -46,8 +47,6 @@ __all__ = [
     "YARDSTICK",
     "ThreeLinkConfig",
     "build_info",
-    "library_path",
-    "library_settings",
     "three_link_library",
     "three_link_section",
 ]
@@ -68,34 +67,6 @@ BUILD_GOAL = 180.0
 
 KNEE_BEND_GOAL = math.radians(8.0)
 """Knee flexion beyond the equilibrium's that counts as a squat [rad] (8 degrees)."""
-
-
-def library_settings(robot: Robot) -> BuildSettings:
-    """Build settings of the three-link default library (a first, small version).
-
-    Constant pushes at the head only (one row of the adaptive grid, both
-    directions, the paper's C_limit), up to 40 N, and no instantaneous pushes:
-    :class:`BuildSettings`' default ``impulse_velocities`` hold two joint
-    velocities each, and the torso rows of 0.3 m steps are the paper's robot's.
-    40 N lies below the bisection limit, so the build meets no infeasible push:
-    with the optimiser of this writing each infeasible one costs minutes.
-    """
-    return BuildSettings(r_grid=(round(robot.head, 4),), p_max=40.0, impulse_velocities=())
-
-
-def library_path(robot: Robot, settings: BuildSettings) -> Path:
-    """Cache file of the library of ``settings`` for ``robot`` (named as the default library)."""
-    from rt_balance.library.store import cache_dir
-
-    return cache_dir() / f"library-{settings.key(robot)[:16]}.npz"
-
-
-def _shipped_path(robot: Robot, settings: BuildSettings) -> Path:
-    """Where the package ships a prebuilt copy (beside the two-link default library)."""
-    from importlib import resources
-
-    name = library_path(robot, settings).name
-    return Path(str(resources.files("rt_balance.library").joinpath("default", name)))
 
 
 def _info_path(path: Path) -> Path:
@@ -123,19 +94,21 @@ def three_link_library(
 ) -> tuple[TrajectoryLibrary | None, Path]:
     """The three-link default library: cached, shipped, or (when ``build``) built into the cache.
 
-    A build records its wall time, the workers and the load average beside the
-    file (``library-<key>.build.json``), for the build-time goal.
+    The file of :meth:`TrajectoryLibrary.default` (default
+    :class:`BuildSettings`). A build here records its wall time, the workers
+    and the load average beside the file (``library-<key>.build.json``), for
+    the build-time goal.
 
     Returns:
         ``(library, path)``; the library is None when none exists and ``build``
         is False.
     """
     from rt_balance.library.build import build_library
-    from rt_balance.library.store import LibraryFileError
+    from rt_balance.library.store import LibraryFileError, default_path, shipped_path
 
-    settings = library_settings(robot)
-    path = library_path(robot, settings)
-    for found in (path, _shipped_path(robot, settings)):
+    settings = BuildSettings()
+    path = default_path(robot)
+    for found in (path, shipped_path(robot)):
         if found.is_file():
             try:
                 return TrajectoryLibrary.load(found, robot), found
@@ -551,9 +524,10 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
         )
         s = lib["settings"]
         lines.append(
-            f"{lib['size']} trajectories, {built}. A first, small library: constant pushes at "
-            f"r = {', '.join(str(v) for v in s.get('r_grid', []))} m only, up to "
-            f"{s.get('p_max')} N each way, C_limit {s.get('c_limit')}, no instantaneous pushes."
+            f"{lib['size']} trajectories, {built}: constant pushes on the rows r = "
+            f"{', '.join(str(v) for v in s.get('r_grid', []))} m up to {s.get('p_max')} N "
+            f"each way, C_limit {s.get('c_limit')}, and "
+            f"{len(s.get('impulse_velocities', []))} instantaneous pushes tried."
         )
         for key, mode in (("step_time", "the EKF"), ("step_time_truth", "the true state")):
             st = section[key]

@@ -11,7 +11,8 @@ import pytest
 
 from rt_balance import squat, three_link
 from rt_balance.experiments import _Plots, _Staging
-from rt_balance.library.store import TrajectoryLibrary
+from rt_balance.library.build import BuildSettings
+from rt_balance.library.store import TrajectoryLibrary, default_path
 from rt_balance.robot import Robot, bundled_urdf
 
 SQUAT_PUSH = 30.0
@@ -69,7 +70,7 @@ def test_a_robot_without_a_knee_is_one_clear_error() -> None:
 def small_library(robot: Robot) -> TrajectoryLibrary:
     """Three forward head-push trajectories of 1 s (0, 15 and 30 N), each region 15 N wide.
 
-    Far smaller than the default three-link library, which takes minutes to build;
+    Far smaller than the default three-link library, which takes over a minute to build;
     the section's code is the same whichever library it is given.
     """
     solved = squat.squat_trajectories(robot, (0.0, 15.0, 30.0), horizon=SHORT)
@@ -123,12 +124,15 @@ def test_quick_section_figures(tmp_path: Path, small_library: TrajectoryLibrary)
         assert f"]({plot})" in text
 
 
-def test_library_settings_fit_the_model(robot: Robot) -> None:
-    settings = three_link.library_settings(robot)
-    assert settings.r_grid == (round(robot.head, 4),)
-    assert all(len(v) == robot.nv for v in settings.impulse_velocities)
-    path = three_link.library_path(robot, settings)
-    assert path.name == f"library-{settings.key(robot)[:16]}.npz"
+def test_the_section_uses_the_default_library(
+    robot: Robot, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The report's three-link library is the one ``rt-balance run --model`` loads."""
+    monkeypatch.setenv("RT_BALANCE_CACHE", str(tmp_path))
+    library, path = three_link.three_link_library(robot, build=False)
+    assert library is None
+    assert path == default_path(robot)
+    assert path.name == f"library-{BuildSettings().key(robot)[:16]}.npz"
 
 
 def test_library_controller_stands_under_small_head_pushes(
