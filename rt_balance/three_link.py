@@ -27,6 +27,7 @@ import json
 import logging
 import math
 import os
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -65,6 +66,9 @@ STEP_GOAL = 0.5e-3
 BUILD_GOAL = 180.0
 """Issue 8's goal for the default three-link library build on this machine [s]."""
 
+_TIMING_RUNS = 20
+"""Most runs a step-timing measurement strings together (see :func:`_step_time`)."""
+
 KNEE_BEND_GOAL = math.radians(8.0)
 """Knee flexion beyond the equilibrium's that counts as a squat [rad] (8 degrees)."""
 
@@ -95,9 +99,11 @@ def three_link_library(
     """The three-link default library: cached, shipped, or (when ``build``) built into the cache.
 
     The file of :meth:`TrajectoryLibrary.default` (default
-    :class:`BuildSettings`). A build here records its wall time, the workers
-    and the load average beside the file (``library-<key>.build.json``), for
-    the build-time goal.
+    :class:`BuildSettings`). A build here starts from nothing (its own
+    temporary checkpoint folder, not the cache's, whose finished tasks a
+    build would take as done) and records its wall time, the workers and the
+    load average beside the file (``library-<key>.build.json``), for the
+    build-time goal.
 
     Returns:
         ``(library, path)``; the library is None when none exists and ``build``
@@ -120,7 +126,10 @@ def three_link_library(
     load = os.getloadavg()[0]
     log.info("building the three-link library into %s (%d workers)", path, workers)
     start = time.perf_counter()
-    library = build_library(robot, settings, workers=workers, progress=progress)
+    with tempfile.TemporaryDirectory() as work_dir:
+        library = build_library(
+            robot, settings, workers=workers, work_dir=Path(work_dir), progress=progress
+        )
     seconds = time.perf_counter() - start
     path.parent.mkdir(parents=True, exist_ok=True)
     library.save(path)
@@ -156,7 +165,9 @@ class ThreeLinkConfig:
         hold_duration: A push is held when the robot stands this long under it [s].
         limit_tol: Resolution of the largest-held-push search [N].
         timing_push: Head push of the step-timing runs (EKF, true state) [N].
-            timing_duration: their length [s].
+        timing_duration: Steps timed, as seconds of standing [s]: a run that
+            falls is followed by another (next seed) until this many steps are
+            timed, as the controller bench restarts its episodes.
     """
 
     squat_fractions: tuple[float, ...] = (0.25, 0.5, 0.75, 0.95)
@@ -326,23 +337,37 @@ def three_link_section(
 def _step_time(
     robot: Robot, library: TrajectoryLibrary, cfg: ThreeLinkConfig, seed: int, use_truth: bool
 ) -> dict[str, Any]:
-    """Wall time of the controller's steps [s] in one run under the timing push, with the load."""
+    """Wall time of the controller's steps [s] under the timing push, with the load.
+
+    Runs of ``timing_duration`` from seeds ``seed``, ``seed + 1``, ... until that
+    many steps are timed (a run that falls is cut short; at most
+    :data:`_TIMING_RUNS` runs).
+    """
     from rt_balance.controllers import BalanceController
     from rt_balance.experiments import simulate
     from rt_balance.plant import PushProfile
 
     ctrl = BalanceController(robot, library, use_truth=use_truth)
     push = PushProfile.constant(cfg.timing_push, robot.head)
-    trace = simulate(robot, ctrl, push, cfg.timing_duration, seed=seed)
+    wanted = round(cfg.timing_duration / robot.T)
+    times: list[np.ndarray] = []
+    falls = 0
+    while sum(t.size for t in times) < wanted and len(times) < _TIMING_RUNS:
+        trace = simulate(robot, ctrl, push, cfg.timing_duration, seed=seed + len(times))
+        times.append(trace.compute)
+        falls += not trace.balanced
+    compute = np.concatenate(times)
     return {
         "push": cfg.timing_push,
         "duration": cfg.timing_duration,
         "use_truth": use_truth,
-        "balanced": trace.balanced,
-        "steps": int(trace.compute.size),
-        "p50": float(np.percentile(trace.compute, 50)),
-        "p99": float(np.percentile(trace.compute, 99)),
-        "max": float(trace.compute.max()),
+        "runs": len(times),
+        "falls": falls,
+        "steps": int(compute.size),
+        "complete": bool(compute.size >= wanted),
+        "p50": float(np.percentile(compute, 50)),
+        "p99": float(np.percentile(compute, 99)),
+        "max": float(compute.max()),
         "load": round(os.getloadavg()[0], 2),
     }
 
@@ -355,7 +380,10 @@ def goals(section: dict[str, Any]) -> dict[str, Any]:
     out["squat_knee_bend"] = {"value": bend, "met": bend is not None and bend > KNEE_BEND_GOAL}
     step = section.get("step_time")
     p99 = None if step is None else step["p99"]
-    out["step_p99"] = {"value": p99, "met": p99 is not None and p99 <= STEP_GOAL}
+    out["step_p99"] = {
+        "value": p99,
+        "met": p99 is not None and step["complete"] and p99 <= STEP_GOAL,
+    }
     lib = section.get("library")
     seconds = None if not lib or not lib["build"] else lib["build"]["seconds"]
     out["library_build"] = {"value": seconds, "met": seconds is not None and seconds <= BUILD_GOAL}
@@ -532,9 +560,9 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
         for key, mode in (("step_time", "the EKF"), ("step_time_truth", "the true state")):
             st = section[key]
             lines.append(
-                f"Controller step with {mode} under {st['push']:g} N at the head for "
-                f"{st['duration']:g} s ({'stood' if st['balanced'] else 'fell'}; "
-                f"{st['steps']} steps): p50 {1e3 * st['p50']:.3f} ms, p99 "
+                f"Controller step with {mode} under {st['push']:g} N at the head, "
+                f"{st['steps']} steps ({st['runs']} runs of up to {st['duration']:g} s, "
+                f"{st['falls']} fell): p50 {1e3 * st['p50']:.3f} ms, p99 "
                 f"{1e3 * st['p99']:.3f} ms, max {1e3 * st['max']:.2f} ms (load average "
                 f"{st['load']:g} on {os.cpu_count()} cores)."
             )

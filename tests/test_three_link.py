@@ -113,9 +113,12 @@ def test_quick_section_figures(tmp_path: Path, small_library: TrajectoryLibrary)
     for key in ("step_time", "step_time_truth"):
         step = section[key]
         assert 0.0 < step["p50"] <= step["p99"] <= step["max"]
-        assert step["steps"] == round(step["duration"] / 0.01) or not step["balanced"]
+        assert step["complete"] == (step["steps"] >= round(step["duration"] / 0.01))
+        assert step["runs"] >= 1 and 0 <= step["falls"] <= step["runs"]
     step = section["step_time"]
-    assert section["goals"]["step_p99"]["met"] == (step["p99"] <= three_link.STEP_GOAL)
+    assert section["goals"]["step_p99"]["met"] == (
+        step["complete"] and step["p99"] <= three_link.STEP_GOAL
+    )
     # A library handed in carries no build record: the build goal is not claimed.
     assert section["library"]["build"] is None
     assert section["goals"]["library_build"] == {"value": None, "met": False}
