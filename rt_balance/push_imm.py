@@ -55,7 +55,10 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   predicts the force as ``f(y) + tr(C_i P_qq) / 2`` and adds
   ``tr(C_i P_qq C_k P_qq) / 2`` to its noise, ``C_i`` the Hessian of ``f_i``
   in the angles at the unpushed equilibrium (:meth:`Robot.ankle_force_hessian`)
-  and ``P_qq`` the mode's predicted angle covariance. With three joints the
+  and ``P_qq`` the mode's predicted angle covariance. ``C`` is held fixed:
+  under a 30 N head push its entries move by 4 % (three-link human) to 8 %
+  (paper's robot). Upright, ``f_x``'s curvature in the angles is zero on both
+  robots, so in practice it is the ``f_z`` row that is corrected. With three joints the
   two force components see two combinations of the angles, the third is
   known to the angle sensors' 0.01 rad, and at fixed torques a bent knee
   drops the centre of mass with an acceleration quadratic in the bend
