@@ -561,7 +561,8 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
             st = section[key]
             lines.append(
                 f"Controller step with {mode} under {st['push']:g} N at the head, "
-                f"{st['steps']} steps ({st['runs']} runs of up to {st['duration']:g} s, "
+                f"{st['steps']} steps ({st['runs']} run{'s' * (st['runs'] != 1)} of up to "
+                f"{st['duration']:g} s, "
                 f"{st['falls']} fell): p50 {1e3 * st['p50']:.3f} ms, p99 "
                 f"{1e3 * st['p99']:.3f} ms, max {1e3 * st['max']:.2f} ms (load average "
                 f"{st['load']:g} on {os.cpu_count()} cores)."

@@ -649,42 +649,65 @@ def test_push_imm_covariance_is_the_mixtures():
     assert np.allclose(np.diag(P), imm.estimate.P_diag, rtol=1e-12, atol=1e-15)
 
 
-def test_push_imm_second_order_force_terms():
-    """One step from standing: the force is predicted with ``tr(C P_qq) / 2`` and
-    its variance has ``tr(C_i P_qq C_k P_qq) / 2`` more, ``C`` the force's
+@pytest.mark.parametrize("locations", [1, 4])
+def test_push_imm_second_order_force_terms(locations):
+    """One step from standing: each mode predicts the force with ``tr(C P_qq) / 2``
+    and its variance has ``tr(C_i P_qq C_k P_qq) / 2`` more, ``C`` the force's
     curvature in the angles (three-link human: its knee's is 1e4 N/rad^2).
 
-    The measurement is the first-order prediction itself, so without the
-    correction the force innovation is zero and with it ``-tr(C P_qq) / 2``;
-    the NIS is recomputed here from eq. (14)'s ``H P H' + T`` plus that variance.
-    One mode (at the head), so no mixing moves the push location the robot is
-    called at.
+    The measurement is the first-order prediction itself (at p = 0 it is the
+    same for every mode), so without the correction the force innovation is
+    zero and with it ``-sum_j mu_j tr(C P_qq,j) / 2``; the NIS is recomputed
+    here from eq. (14)'s ``H P H' + T`` plus that variance, mode by mode (the
+    mixing and the anchor replayed: each mode's ``P_qq`` depends on the push
+    location its prediction is called at, through ``dx+/dp``).
     """
     from rt_balance.push_imm import PushImm, PushImmSettings
 
     robot = rb.Robot.from_urdf(bundled_urdf("three_link_human"))
-    nq, nx = robot.nq, robot.nx
+    nq, nx, n = robot.nq, robot.nx, locations
     u = robot.equilibrium(0.0).u
     C = robot.ankle_force_hessian(np.zeros(nx), u)[:, :nq, :nq]
-    pred = robot.predict_derivatives(np.zeros(nx), u, 0.0, robot.head)
-    force = robot.ankle_force_derivatives(pred.x_next, u, 0.0, robot.head)
-    z = np.concatenate((pred.x_next[:nq], force.f))
-    on = PushImm(robot, PushImmSettings(locations=1))
-    off = PushImm(robot, PushImmSettings(locations=1, angle_curvature=False))
+    first = robot.predict_derivatives(np.zeros(nx), u, 0.0, robot.head)
+    z = np.concatenate((first.x_next[:nq], robot.ankle_force(first.x_next, u, 0.0, robot.head)))
+    settings = PushImmSettings(locations=n)
+    on = PushImm(robot, settings)
+    off = PushImm(robot, PushImmSettings(locations=n, angle_curvature=False))
     est_on, est_off = on.step(u, z), off.step(u, z)
-    F = np.eye(nx + 2)
-    F[:nx, :nx], F[:nx, nx], F[:nx, nx + 1] = pred.fx, pred.fp, pred.fr
-    P = F @ on.P0 @ F.T + on.S
-    Pqq = P[:nq, :nq]
-    df = 0.5 * np.einsum("iab,ba->i", C, Pqq)
-    dT = 0.5 * np.einsum("iab,bc,kcd,da->ik", C, Pqq, C, Pqq)
-    assert abs(df[1]) > 1e-3  # a term worth having: the force noise is 0.01 N
     np.testing.assert_allclose(est_off.innovation, 0.0, atol=1e-9)
-    np.testing.assert_allclose(est_on.innovation[nq:], -df, rtol=1e-6, atol=1e-12)
-    H = np.zeros((nq + 2, nx + 2))
-    H[:nq, :nq] = np.eye(nq)
-    H[nq:, :nx], H[nq:, nx], H[nq:, nx + 1] = force.dx, force.dp, force.dr
-    S_innov = H @ P @ H.T + on.T
-    S_innov[nq:, nq:] += dT
-    e = np.concatenate((np.zeros(nq), -df))
-    assert est_on.nis == pytest.approx(e @ np.linalg.solve(S_innov, e), rel=1e-6)
+    # The mixing from uniform probabilities (module docstring), then each mode.
+    pi = np.full((n, n), settings.switch / max(n - 1, 1))
+    np.fill_diagonal(pi, 1.0 - settings.switch if n > 1 else 1.0)
+    c = pi.T @ np.full(n, 1.0 / n)
+    anchor_var = on.P0[-1, -1]  # P0's location variance is the anchor's, (spacing / 2)^2
+    df_modes, nis_modes = [], []
+    for j in range(n):
+        w = pi[:, j] / n / c[j]
+        r_mix = w @ on.locations
+        P = on.P0.copy()
+        P[-1, -1] += w @ (on.locations - r_mix) ** 2
+        pred = robot.predict_derivatives(np.zeros(nx), u, 0.0, r_mix)
+        F = np.eye(nx + 2)
+        F[:nx, :nx], F[:nx, nx], F[:nx, nx + 1] = pred.fx, pred.fp, pred.fr
+        P = F @ P @ F.T + on.S
+        r_anchored = r_mix + P[-1, -1] * (on.locations[j] - r_mix) / (P[-1, -1] + anchor_var)
+        P -= np.outer(P[-1], P[-1]) / (P[-1, -1] + anchor_var)
+        force = robot.ankle_force_derivatives(pred.x_next, u, 0.0, r_anchored)
+        Pqq = P[:nq, :nq]
+        df = 0.5 * np.einsum("iab,ba->i", C, Pqq)
+        dT = 0.5 * np.einsum("iab,bc,kcd,da->ik", C, Pqq, C, Pqq)
+        H = np.zeros((nq + 2, nx + 2))
+        H[:nq, :nq] = np.eye(nq)
+        H[nq:, :nx], H[nq:, nx], H[nq:, nx + 1] = force.dx, force.dp, force.dr
+        S_innov = H @ P @ H.T + on.T
+        S_innov[nq:, nq:] += dT
+        e = np.concatenate((np.zeros(nq), -df))
+        df_modes.append(df)
+        nis_modes.append(e @ np.linalg.solve(S_innov, e))
+    df_modes = np.array(df_modes)
+    assert abs(df_modes[:, 1]).min() > 1e-3  # a term worth having: the force noise is 0.01 N
+    if n > 1:
+        assert np.ptp(df_modes[:, 1]) > 1e-3 * abs(df_modes[:, 1]).max()  # modes differ
+    mu = on.mode_probabilities
+    np.testing.assert_allclose(est_on.innovation[nq:], -(mu @ df_modes), rtol=1e-6, atol=1e-12)
+    assert est_on.nis == pytest.approx(c @ np.array(nis_modes), rel=1e-6)
