@@ -56,10 +56,13 @@ _ARMIJO = 1e-4
 """Sufficient-decrease fraction of the merit's directional derivative."""
 _MAX_BACKTRACKS = 30
 """Halvings of the step before the line search gives up."""
-_IPM_MAX_ITER = 200
-"""Newton iterations of the interior point. Most QPs take 5-20; those near the edge
-of what the robot survives (a large initial velocity, a push near the limit) take
-100-130, where proxsuite, their fallback, spends 10-25 s on each."""
+_IPM_MAX_ITER = 400
+"""Newton iterations of the interior point (about 1.5 ms each at 300 knots). Most QPs
+take 5-20; those near the edge of what the robot survives (a large initial velocity,
+a push near the limit) take 100-130, and a few during the continuation of a hard
+cold start over 200, where proxsuite, their fallback, spends 3-110 s on each: the
+two-link human's 60 N head push took 180 s with 200 iterations, 15 s with 400 (the
+same optimum), and its bisection limit 219 s against 34 s (the same 78.75 N)."""
 _QP_MAX_ITER = 600
 """Outer (augmented-Lagrangian) iteration limit of each proxsuite QP solve."""
 _QP_EPS = 1e-9
