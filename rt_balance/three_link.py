@@ -14,7 +14,8 @@ same chain mass and height), the section measures:
 * the three-link default library (the model's :meth:`TrajectoryLibrary.default`,
   which ``rt-balance run --model three_link_human`` loads), its build time,
   and the largest constant head push the library controller holds with the EKF
-  (and with the true state) on the simulated robot;
+  (and with the true state) on the simulated robot; the same for the two-link
+  human with its own default library;
 * the controller's step time (p50, p99) on the three-link model.
 
 Nothing here changes the two-link part of the report: it runs after it, on
@@ -96,7 +97,9 @@ def three_link_library(
     workers: int | None = None,
     progress: Callable[[int, int, object], None] | None = None,
 ) -> tuple[TrajectoryLibrary | None, Path]:
-    """The three-link default library: cached, shipped, or (when ``build``) built into the cache.
+    """A bundled model's default library: cached, shipped, or (when ``build``) built into the cache.
+
+    Used for the three-link human and for its yardstick, the knee-locked two-link human.
 
     The file of :meth:`TrajectoryLibrary.default` (default
     :class:`BuildSettings`). A build here starts from nothing (its own
@@ -262,9 +265,6 @@ def three_link_section(
         library: The three-link library (default: :func:`three_link_library`).
     """
     from rt_balance import squat
-    from rt_balance.controllers import BalanceController
-    from rt_balance.experiments import largest_held_push, simulate
-    from rt_balance.plant import PushProfile
 
     robot = Robot.from_urdf(bundled_urdf(MODEL))
     twin = Robot.from_urdf(bundled_urdf(YARDSTICK))
@@ -312,6 +312,33 @@ def three_link_section(
         "build": info,
         "file": None if path is None else path.name,
     }
+    out["held"] = _held(robot, library, bound, cfg, seed)
+    out["step_time"], out["step_time_truth"] = (
+        _step_time(robot, library, cfg, seed, use_truth) for use_truth in (False, True)
+    )
+    # The yardstick's own default library and held pushes, when it has one.
+    twin_library, twin_path = three_link_library(twin, build=cfg.build_library)
+    out["yardstick_library"] = None
+    out["held_yardstick"] = None
+    if twin_library is not None:
+        out["yardstick_library"] = {
+            "size": int(twin_library.size),
+            "build": build_info(twin_path),
+            "file": twin_path.name,
+        }
+        twin_bound = out["bisection"][YARDSTICK]["value"]
+        out["held_yardstick"] = _held(twin, twin_library, twin_bound, cfg, seed)
+    return out
+
+
+def _held(
+    robot: Robot, library: TrajectoryLibrary, bound: float | None, cfg: ThreeLinkConfig, seed: int
+) -> dict[str, Any]:
+    """The largest constant head push the library controller holds, with the EKF and the truth."""
+    from rt_balance.controllers import BalanceController
+    from rt_balance.experiments import largest_held_push, simulate
+    from rt_balance.plant import PushProfile
+
     held: dict[str, Any] = {"r": robot.head, "hold_duration": cfg.hold_duration}
     upper = max(1.2 * bound, 10.0) if bound is not None else 100.0
     for name, use_truth in (("library_ekf", False), ("library_truth", True)):
@@ -326,12 +353,8 @@ def three_link_section(
         held[f"{name}_falls_at"] = fell if math.isfinite(fell) else None
         held[f"{name}_runs"] = runs
         held[f"{name}_fraction_of_bisection"] = value / bound if bound else None
-        log.info("three-link %s holds %.1f N at the head (limit %s N)", name, value, bound)
-    out["held"] = held
-    out["step_time"], out["step_time_truth"] = (
-        _step_time(robot, library, cfg, seed, use_truth) for use_truth in (False, True)
-    )
-    return out
+        log.info("%s: %s holds %.1f N at the head (limit %s N)", robot.name, name, value, bound)
+    return held
 
 
 def _step_time(
@@ -474,10 +497,14 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
         "|---|---|---|---|",
     ]
     held = section.get("held")
-    for key, label in ((MODEL, "three-link human"), (YARDSTICK, "two-link human (knee locked)")):
+    rows = (
+        (MODEL, "three-link human", held),
+        (YARDSTICK, "two-link human (knee locked)", section.get("held_yardstick")),
+    )
+    for key, label, found in rows:
         cells = [num(bis[key]["value"])]
-        if key == MODEL and held is not None:
-            cells += [num(held["library_ekf"]), num(held["library_truth"])]
+        if found is not None:
+            cells += [num(found["library_ekf"]), num(found["library_truth"])]
         else:
             cells += ["—", "—"]
         lines.append(f"| {label} | {' | '.join(cells)} |")
@@ -499,11 +526,22 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
     if held is not None:
         lines += [
             "",
-            f"Held: the robot stands {held['hold_duration']:g} s under the constant push; "
-            f"found by bisection to the resolution of the search ("
-            f"EKF: falls at {num(held['library_ekf_falls_at'])} N; true state: falls at "
-            f"{num(held['library_truth_falls_at'])} N).",
+            f"Held: the robot stands {held['hold_duration']:g} s under the constant push, "
+            "each model with its own default library; found by bisection to the resolution "
+            f"of the search (three-link, EKF: falls at {num(held['library_ekf_falls_at'])} N; "
+            f"true state: falls at {num(held['library_truth_falls_at'])} N).",
         ]
+    twin_lib = section.get("yardstick_library")
+    if twin_lib is not None:
+        b = twin_lib["build"]
+        built = "not built by this code" if not b else f"built in {b['seconds']:.0f} s"
+        lines.append(
+            f"The two-link human's default library: {twin_lib['size']} trajectories, {built}."
+        )
+    else:
+        lines.append(
+            "The two-link human has no default library at hand (the quick report builds none)."
+        )
     sq = section["squat"]
     lines += [
         "",

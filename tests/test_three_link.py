@@ -83,7 +83,10 @@ def small_library(robot: Robot) -> TrajectoryLibrary:
     )
 
 
-def test_quick_section_figures(tmp_path: Path, small_library: TrajectoryLibrary) -> None:
+def test_quick_section_figures(
+    tmp_path: Path, small_library: TrajectoryLibrary, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("RT_BALANCE_CACHE", str(tmp_path / "cache"))
     staging = _Staging(tmp_path)
     plots = _Plots(Robot.paper(), staging)
     cfg = three_link.ThreeLinkConfig.for_run(quick=True)
@@ -110,6 +113,8 @@ def test_quick_section_figures(tmp_path: Path, small_library: TrajectoryLibrary)
         falls = held[f"{name}_falls_at"]
         assert falls is None or 0.0 < falls - held[name] <= cfg.limit_tol
     assert held["library_truth"] >= 15.0
+    # The quick section builds no library for the yardstick, and says so.
+    assert section["yardstick_library"] is None and section["held_yardstick"] is None
     for key in ("step_time", "step_time_truth"):
         step = section[key]
         assert 0.0 < step["p50"] <= step["p99"] <= step["max"]
@@ -125,6 +130,13 @@ def test_quick_section_figures(tmp_path: Path, small_library: TrajectoryLibrary)
     text = "\n".join(three_link.markdown(section, 60.0))
     for plot in section["plots"].values():
         assert f"]({plot})" in text
+    assert "two-link human has no default library at hand" in text
+    # With one, its held pushes fill the yardstick's row.
+    section["held_yardstick"] = {**held, "library_ekf": 12.25, "library_truth": 34.5}
+    section["yardstick_library"] = {"size": 3, "build": None, "file": "library-x.npz"}
+    text = "\n".join(three_link.markdown(section, 60.0))
+    assert "| two-link human (knee locked) | — | 12.2 | 34.5 |" in text
+    assert "default library: 3 trajectories, not built by this code" in text
 
 
 def test_the_section_uses_the_default_library(
