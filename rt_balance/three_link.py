@@ -127,7 +127,7 @@ def three_link_library(
         return None, path
     workers = workers or os.cpu_count() or 1
     load = os.getloadavg()[0]
-    log.info("building the three-link library into %s (%d workers)", path, workers)
+    log.info("building %s's default library into %s (%d workers)", robot.name, path, workers)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as work_dir:
         library = build_library(
@@ -147,7 +147,7 @@ def three_link_library(
     }
     with atomic_write(_info_path(path), "w") as f:
         f.write(json.dumps(info, indent=1))
-    log.info("three-link library: %d trajectories in %.0f s", library.size, seconds)
+    log.info("%s library: %d trajectories in %.0f s", robot.name, library.size, seconds)
     return library, path
 
 
