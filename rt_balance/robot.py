@@ -603,9 +603,7 @@ class Robot:
         chain, k, r_limit = self._chain, self.push_link, self._r_limit
         if not _bank_terms_kernel(xs, b.u, p, r, chain, k, r_limit, b.q, b.v, b.tau, b.w):
             self._check_many(xs, u, p, r)
-        model, derivatives = self.model, pin.computeABADerivatives
-        for data, q, v, tau in b.calls:
-            derivatives(model, data, q, v, tau)
+        b.derivatives()
         return b
 
     def _predict_many_fast(
@@ -638,12 +636,10 @@ class Robot:
         )
         if integrator != "rk4":
             return
-        model, chain, k, aba = self.model, self._chain, self.push_link, pin.aba
-        args = (b.ddq, h, u, p, r, chain, k, b.q, b.v, b.tau, x_next)
+        args = (b.ddq, h, u, p, r, self._chain, self.push_link, b.q, b.v, b.tau, x_next)
         for stage in range(1, 4):
             _bank_rk4_kernel(xs, b.rates, stage, *args)
-            for data, q, v, tau in b.calls:
-                aba(model, data, q, v, tau)
+            b.accelerations()
         _bank_rk4_kernel(xs, b.rates, 4, *args)
 
     def _force_many_fast(
@@ -899,8 +895,8 @@ class Robot:
         """:meth:`step_derivatives` and :meth:`ankle_force_derivatives` at N points.
 
         One ABA-derivative evaluation per knot, on a :class:`_Bank` of
-        :data:`_KNOT_CHUNK` Pinocchio ``Data``: per chunk of knots one compiled
-        call splits the states and torques, one call per knot evaluates, and
+        :data:`_KNOT_CHUNK` knots: per chunk one compiled call splits the
+        states and torques, one Pinocchio call evaluates them all, and
         one compiled call does the rest (the push's terms, the chain rule
         through ``M^-1``, eq. 2, and the ankle force with the centre of mass's
         kinematics in closed form, as the filters' :meth:`_force_fast`; it
@@ -935,10 +931,9 @@ class Robot:
         jac = np.empty((N, nx, width))
         force = np.empty((N, 2))
         force_jac = np.empty((N, 2, width))
-        model, chain, link, T = self.model, self._chain, self.push_link, self.T
+        chain, link, T = self._chain, self.push_link, self.T
         p, r = np.ascontiguousarray(push[:, 0]), np.ascontiguousarray(push[:, 1])
         b = self._bank(_KNOT_CHUNK)
-        derivatives = pin.computeABADerivatives
         for start in range(0, N, _KNOT_CHUNK):
             stop = min(start + _KNOT_CHUNK, N)
             # Checked above: the kernel's own checks are off (r_limit inf).
@@ -946,8 +941,7 @@ class Robot:
                 xs[start:stop], us[start:stop], p[start:stop], r[start:stop], chain, link,
                 math.inf, b.q, b.v, b.tau, b.w,
             )  # fmt: skip
-            for data, q, v, tau in b.calls[: stop - start]:
-                derivatives(model, data, q, v, tau)
+            b.derivatives()
             _trajectory_chunk_kernel(
                 start, stop - start, xs, p, b.ddq, b.a_q, b.a_v, b.minv, b.q, b.v, b.w,
                 self._segments, T, self._weight, b.jac_a, x_next, jac, force, force_jac,
@@ -1059,35 +1053,76 @@ class Robot:
 
 
 class _Bank:
-    """Scratch of a bank of n filters: one Pinocchio ``Data`` per point, and its outputs.
+    """Scratch of a bank of n points: one Pinocchio tree of n copies of the chain, and its outputs.
 
-    ``q``, ``v``, ``tau`` (n, nq), ``w`` (n, nq, nq + 2) and ``jac_a`` (n, nv,
-    width) as the single-point scratch of :class:`Robot`, stacked, and ``u``
-    (n, nu) the points' torques (a filter bank's one torque on every row),
-    ``rates`` (n, 4, nx) the RK4 stages' rates; ``calls``
-    the per-point arguments ``(data, q[j], v[j], tau[j])`` of Pinocchio's call;
-    ``ddq``, ``a_q``, ``a_v``, ``minv`` tuples of each ``Data``'s ABA outputs
-    (views that each call overwrites in place), for the compiled loops. Numba
-    compiles those loops once per bank size (the tuples' length is their type):
-    about 0.5 s at the first step of a bank of a new size, then from the cache.
+    The tree (:func:`_disjoint_copies`) hangs n copies of the robot's chain from
+    the universe, so one ABA (or ABA-derivatives) call evaluates all n points:
+    its mass matrix is block diagonal, and each copy's block is the robot's at
+    that point (equal to a call per point to about 1e-14). One call instead of
+    n saves Pinocchio's per-call cost from Python (about 1-2 us each here).
+    ``q``, ``v``, ``tau`` (n, nq) are the points' joint vectors (their flat
+    views ``flat`` are the tree's), ``w`` (n, nq, nq + 2) and ``jac_a`` (n, nv,
+    width) as the single-point scratch of :class:`Robot`, stacked, ``u`` (n,
+    nu) the points' torques (a filter bank's one torque on every row), ``rates``
+    (n, 4, nx) the RK4 stages' rates; ``ddq`` (n, nv) and ``a_q``, ``a_v``,
+    ``minv`` (n, nv, nv) the tree's ABA outputs, point by point: views into its
+    ``Data`` (its diagonal blocks) that each call overwrites in place, for the
+    compiled loops. Unused rows stay finite (zeros), so a partly filled bank
+    never feeds Pinocchio a NaN.
     """
 
     def __init__(self, model: pin.Model, n: int, width: int) -> None:
         nq = model.nq
-        datas = [model.createData() for _ in range(n)]
-        self.q, self.v, self.tau = np.empty((n, nq)), np.empty((n, nq)), np.empty((n, nq))
+        self.tree = _disjoint_copies(model, n)
+        self.data = self.tree.createData()
+        self.q, self.v, self.tau = np.zeros((n, nq)), np.zeros((n, nq)), np.zeros((n, nq))
+        self.flat = (self.q.reshape(-1), self.v.reshape(-1), self.tau.reshape(-1))
         self.u = np.empty((n, model.nv))
         self.rates = np.empty((n, 4, 2 * model.nv))
         self.w = np.empty((n, nq, nq + 2))
         self.jac_a = np.empty((n, nq, width))
-        self.calls = [(d, self.q[j], self.v[j], self.tau[j]) for j, d in enumerate(datas)]
-        zero = np.zeros(nq)
-        for d in datas:  # sizes every output, so the views below stay valid
-            pin.computeABADerivatives(model, d, zero, zero, zero)
-        self.ddq = tuple(d.ddq for d in datas)
-        self.a_q = tuple(d.ddq_dq for d in datas)
-        self.a_v = tuple(d.ddq_dv for d in datas)
-        self.minv = tuple(d.Minv for d in datas)
+        pin.computeABADerivatives(self.tree, self.data, *self.flat)  # sizes every output
+        d = self.data
+        self.ddq = d.ddq.reshape(n, nq)
+        self.a_q = _diagonal_blocks(d.ddq_dq, n, nq)
+        self.a_v = _diagonal_blocks(d.ddq_dv, n, nq)
+        self.minv = _diagonal_blocks(d.Minv, n, nq)
+
+    def derivatives(self) -> None:
+        """ABA and its derivatives at every point, into ``ddq``, ``a_q``, ``a_v``, ``minv``."""
+        pin.computeABADerivatives(self.tree, self.data, *self.flat)
+
+    def accelerations(self) -> None:
+        """ABA's accelerations at every point, into ``ddq``."""
+        pin.aba(self.tree, self.data, *self.flat)
+
+
+def _disjoint_copies(model: pin.Model, n: int) -> pin.Model:
+    """The serial chain ``model`` n times over, each copy hung from the universe as it is.
+
+    Joint models, placements, inertias, armature and gravity are the chain's;
+    copy c's joints are ``c * nq`` to ``(c + 1) * nq - 1`` in q, v and tau.
+    """
+    tree = pin.Model()
+    tree.gravity = model.gravity
+    for c in range(n):
+        ids = {0: 0}
+        for i in range(1, model.njoints):
+            ids[i] = tree.addJoint(
+                ids[model.parents[i]], model.joints[i], model.jointPlacements[i],
+                f"{model.names[i]}_{c}",
+            )  # fmt: skip
+            tree.appendBodyToJoint(ids[i], model.inertias[i], pin.SE3.Identity())
+    tree.armature = np.tile(model.armature, n)
+    return tree
+
+
+def _diagonal_blocks(matrix: np.ndarray, n: int, m: int) -> np.ndarray:
+    """The n diagonal (m, m) blocks of a (n m, n m) array, as a read-only (n, m, m) view."""
+    s0, s1 = matrix.strides
+    return np.lib.stride_tricks.as_strided(
+        matrix, shape=(n, m, m), strides=(m * (s0 + s1), s0, s1), writeable=False
+    )
 
 
 def _check_integrator(integrator: str) -> None:
@@ -1418,10 +1453,10 @@ def _bank_terms_kernel(
 @numba.njit(cache=True)
 def _bank_step_kernel(
     xs: np.ndarray,
-    ddq: tuple,
-    a_q: tuple,
-    a_v: tuple,
-    minv: tuple,
+    ddq: np.ndarray,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
     w: np.ndarray,
     h: float,
     jac_a: np.ndarray,
@@ -1429,7 +1464,7 @@ def _bank_step_kernel(
     jac: np.ndarray,
     taylor: bool,
 ) -> None:
-    """:func:`_euler_step_kernel` at each point, from each point's ABA outputs (tuples of n)."""
+    """:func:`_euler_step_kernel` at each point, from the points' ABA outputs (:class:`_Bank`)."""
     for j in range(xs.shape[0]):
         _euler_step_kernel(
             xs[j], ddq[j], a_q[j], a_v[j], minv[j], w[j], h, jac_a[j], x_next[j], jac[j], taylor
@@ -1441,7 +1476,7 @@ def _bank_rk4_kernel(
     xs: np.ndarray,
     rates: np.ndarray,
     stage: int,
-    ddq: tuple,
+    ddq: np.ndarray,
     h: float,
     u: np.ndarray,
     p: np.ndarray,
@@ -1456,8 +1491,8 @@ def _bank_rk4_kernel(
     """:func:`_rk4_point_kernel` at each point: RK4 stage ``stage`` of every point's step.
 
     ``rates`` (n, 4, nx), the rows of ``q``, ``v``, ``tau`` (n, nq) and of
-    ``x_next`` (n, nx) per point, each point's ABA accelerations in ``ddq``
-    (a tuple of n).
+    ``x_next`` (n, nx) per point, each point's ABA accelerations in the rows
+    of ``ddq`` (n, nv).
     """
     for j in range(xs.shape[0]):
         _rk4_point_kernel(
@@ -1470,11 +1505,11 @@ def _bank_rk4_kernel(
 def _bank_force_kernel(
     q: np.ndarray,
     v: np.ndarray,
-    ddq: tuple,
+    ddq: np.ndarray,
     segments: np.ndarray,
-    a_q: tuple,
-    a_v: tuple,
-    minv: tuple,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
     w: np.ndarray,
     p: np.ndarray,
     weight: float,
@@ -1482,7 +1517,7 @@ def _bank_force_kernel(
     f: np.ndarray,
     jac: np.ndarray,
 ) -> None:
-    """:func:`_com_force_kernel` at each point, from each point's ABA outputs (tuples of n)."""
+    """:func:`_com_force_kernel` at each point, from the points' ABA outputs (:class:`_Bank`)."""
     for j in range(q.shape[0]):
         _com_force_kernel(
             q[j], v[j], ddq[j], segments, a_q[j], a_v[j], minv[j], w[j], p[j], weight,
@@ -1496,10 +1531,10 @@ def _trajectory_chunk_kernel(
     n: int,
     xs: np.ndarray,
     p: np.ndarray,
-    ddq: tuple,
-    a_q: tuple,
-    a_v: tuple,
-    minv: tuple,
+    ddq: np.ndarray,
+    a_q: np.ndarray,
+    a_v: np.ndarray,
+    minv: np.ndarray,
     q: np.ndarray,
     v: np.ndarray,
     w: np.ndarray,
@@ -1514,7 +1549,7 @@ def _trajectory_chunk_kernel(
 ) -> None:
     """Knots ``start`` to ``start + n`` of :meth:`Robot.trajectory_derivatives`.
 
-    From each knot's ABA outputs (tuples: the bank's ``Data`` i for knot
+    From each knot's ABA outputs (point i of the :class:`_Bank`'s for knot
     ``start + i``) and its split state and push terms (rows i of ``q``, ``v``
     (n, nq), ``w`` (n, nq, nq + 2)): eq. (2) and its Jacobian into
     ``x_next[k]``, ``jac[k]`` (:func:`_euler_step_kernel`), the ankle force into

@@ -374,10 +374,12 @@ def test_prediction_follows_the_continuous_dynamics(robot):
 def test_filter_fast_paths_are_the_public_methods(name):
     """The filters' allocation-free paths against the public methods.
 
-    _step_fast and the bank's _predict_many_fast (every integrator) bitwise;
+    _step_fast bitwise; the bank's _predict_many_fast (every integrator; one
+    Pinocchio call on a tree of copies, whose dense products sum the same
+    terms in another order) to 1e-12 of each row's largest entry;
     _force_fast and _force_many_fast (the centre of mass in closed form, not
-    Pinocchio's centroidal derivatives) to 1e-12 of each row's largest entry
-    (measured 1.5e-13 on the three-link model). Including the errors: a
+    Pinocchio's centroidal derivatives) to 1e-12 as well (measured 1.5e-13 on
+    the three-link model). Including the errors: a
     non-finite value or a push off the link raises the same ValueError.
     """
     robot = rb.Robot.from_urdf(bundled_urdf(name))
@@ -403,8 +405,8 @@ def test_filter_fast_paths_are_the_public_methods(name):
         want = robot.predict_derivatives_many(xs, u, p, r, integrator)
         got = np.empty_like(want[0]), np.empty_like(want[1])
         robot._predict_many_fast(xs, u, p, r, integrator, *got)
-        for a, b in zip(got, want, strict=True):
-            np.testing.assert_array_equal(a, b)
+        assert_close_rows(got[0], want[0])
+        assert_close_rows(got[1].reshape(-1, nx + nu + 2), want[1].reshape(-1, nx + nu + 2))
     want = robot.ankle_force_derivatives_many(xs, u, p, r)
     got = np.empty_like(want[0]), np.empty_like(want[1])
     robot._force_many_fast(xs, u, p, r, *got)
