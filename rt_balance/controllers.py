@@ -60,7 +60,8 @@ class TruthEstimate:
     """The truth dressed as an estimate (for controllers given the true state).
 
     Same fields as the EKF's estimate: x (nx,), p, r, y (nx + 2,), P_diag (nx + 2,)
-    zeros, nis nan, used (nz,) all True, nothing dropped, gated or reinitialised.
+    zeros, nis nan, used (nz,) all True, nothing dropped, gated or reinitialised,
+    no offset of f_z.
     """
 
     x: np.ndarray
@@ -75,6 +76,7 @@ class TruthEstimate:
     outliers: int = 0
     reinitialised: bool = False
     resets: int = 0
+    force_bias: float = 0.0
 
 
 class StepInfo(NamedTuple):
@@ -97,6 +99,8 @@ class StepInfo(NamedTuple):
         active: Limits the command sits on. qp_status: the QP's status.
         qp_fallback: The QP fell back to its projection.
         compute_time: Wall time of the whole step [s].
+        force_bias: The estimator's offset of the measured ``f_z`` [N] (0 when
+            it has none).
     """
 
     k: int
@@ -120,6 +124,7 @@ class StepInfo(NamedTuple):
     qp_status: str
     qp_fallback: bool
     compute_time: float
+    force_bias: float = 0.0
 
 
 @runtime_checkable
@@ -241,7 +246,12 @@ class _Base:
         else:
             used = np.asarray(used, dtype=bool)
             trusted = used.shape == (self.nz,) and all(used[nq:].tolist())
-            f_measured = z[nq:] if trusted else None
+            f_measured = z[nq:].copy() if trusted else None
+            if f_measured is not None:
+                # An offset of f_z is the sensor's (the foot bears the model's
+                # force) or the weight's (it bears the measured one): the QP
+                # takes the smaller, the tighter for every foot row.
+                f_measured[-1] -= max(float(getattr(est, "force_bias", 0.0)), 0.0)
         res: QpResult = self.qp.solve(u_des, x_hat, p_hat, r_hat, self.u_prev, f_measured)
         u = res.u
         self.last = StepInfo(
@@ -266,6 +276,7 @@ class _Base:
             res.status,
             res.fallback,
             time.perf_counter() - t0,
+            float(getattr(est, "force_bias", 0.0)),
         )
         self.u_prev = u
         self.k += 1

@@ -250,6 +250,9 @@ class Estimate(NamedTuple):
         outliers: Components rejected by the gate since construction.
         reinitialised: The filter re-initialised at this step.
         resets: Re-initialisations since construction.
+        force_bias: The estimated offset of the measured ``f_z`` [N] (the
+            sensor's, or the model's weight error; 0 for a filter without one,
+            such as this module's :class:`Ekf`).
 
     """
 
@@ -266,6 +269,7 @@ class Estimate(NamedTuple):
     outliers: int
     reinitialised: bool
     resets: int
+    force_bias: float = 0.0
 
 
 class Ekf:

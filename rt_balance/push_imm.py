@@ -15,15 +15,16 @@ its own hypothesis where the push is too weak to show its location), mixed as
 an interacting multiple-model (IMM) filter (Blom and Bar-Shalom) whose mode
 probabilities ``mu_i`` come from the innovations' likelihoods. Notation::
 
-    y_i = (x, p, r)              (nx + 2,)  mode i: state, push [N], location [m]
-    z   = (q, f_x, f_z)          (nz,)      as for the EKF (eqs. 9, 12)
+    y_i = (x, b, p, r)           (nx + 3,)  mode i: state, offset of f_z [N], push [N],
+                                            location [m]; the estimate's y is (x, p, r)
+    z   = (q, f_x, f_z + b)      (nz,)      as for the EKF (eqs. 9, 12), f_z offset by b
     y_i(k+1) = g(y_i, u) + w,  w ~ N(0, S)             eqs. (8), (11)
     anchor:  r_i = r + n,  n ~ N(0, (spacing / 2)^2)    each step, before the update
     mixing:  y_0j = sum_i mu_i|j y_i,  P_0j = sum_i mu_i|j (P_i + dy dy')
     mu_j(k) ~ likelihood_j(z(k))^w sum_i pi_ij mu_i(k-1),  w = min(1, s^2 / locate^2)
     output:  y = sum_j mu_j y_j
 
-Five further departures from the paper's filter, each measured in closed loop
+Six further departures from the paper's filter, each measured in closed loop
 with the library controller (the 42 N head push from t = 0, the 50 N pulse and
 the 15/45/25 N sequence all fall under the paper's filter; see the README):
 
@@ -75,6 +76,33 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   out: one step after an onset the push variance opened there (30 N) has
   spread into the velocities (about 0.15 rad/s), which makes that term
   about 0.7 N, more than the allowance, on a heuristic variance.
+* The measured ``f_z`` carries an offset ``b`` [N], a state of its own: ``P0``
+  gives it 5 N (``force_bias_std``: a weight error of 1 % is 4.8 N on the
+  paper's robot) and it random-walks by 0.001 N a step
+  (``force_bias_walk``). It stands for a force sensor's offset and for the
+  model's weight error (a mass or ``g`` off), which a standing robot cannot
+  tell apart. Without it the bank trusted the model's weight to its 0.1 N
+  allowance, and the library controller fell standing still on a robot that
+  was not exactly its model. Measured on the paper's robot simulated
+  independently (Pinocchio's ABA with the push as an external force, its own
+  RK4 and ankle force), seeds 0-2, standing and under the 42 N head push:
+  an ``f_z`` reading 0.5 N high held 3 of 6 runs before and 6 now, 2 N low 0
+  and 6, ``g`` = 9.80665 m/s^2 (the model's 9.81) 3 and 6, a robot 1 %
+  heavier or lighter 1 of 12 and 12; on the three-link human (standing) 0
+  of 3 before for each of those, 3 of 3 now. Upright at rest ``f_z``'s other
+  terms are of second order, so the first update takes the offset whole; a
+  horizontal push changes ``f_z`` only through the motion, so the offset does
+  not compete with the push. ``f_x``'s offset would (``f_x = -p`` at rest)
+  and is left to the push, as a push of that size. The controller's torque
+  QP anchors its force to the measured one less the offset when it is
+  positive (the smaller of the two readings, the tighter for every foot row).
+  A re-initialisation keeps the offset's estimate and opens its variance to
+  ``P0``'s again. Not held yet on the independent robot: 2 % of mass error
+  under the 42 N push (1 and 0 of 3), its centre of mass 2 % higher (0 of 3,
+  as before), and an ``f_x`` reading 2 N high under it holds 7 of seeds 0-9
+  (9 before). The price on the nominal robot: 134 of 160 runs held instead
+  of 140 (the runs of the curvature's bullet above; a change of 0.0001 N to
+  the force allowance alone gives 138-139), three-link human 61 of 84 instead of 63.
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
   squared exceeds the ``onset_probability`` chi-square quantile, or a
   component would fail the gate, the update is redone with the push variance
@@ -100,10 +128,12 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   (1.75 sigma), at most 1. Without a push the probabilities relax toward
   uniform at the switching rate. Over 50 Monte-Carlo runs of the bank's own
   model from standing (tests/test_estimator.py, ``imm_nees_runs``; seeds
-  0-23) the time-averaged ANEES is 5.3-7.0 against 6 for a consistent filter
-  and the 95 % bounds [5.08, 7.00], inside them on 23 of the 24 seeds (seed
-  18: 7.02; a consistent filter is outside on 5 %); 7.9-9.2 without the
-  weight (seeds 0-7).
+  0-23; the truth's ``f_z`` offset drawn from ``P0`` and walking as ``S``
+  says) the time-averaged ANEES of ``(x, p, r)`` is 5.00-6.99 against 6 for a
+  consistent filter and the 95 % bounds [5.08, 7.00], inside them on 22 of
+  the 24 seeds (seeds 3 and 23: 5.00 and 5.06, on the conservative side; a
+  consistent filter is outside on 5 %); before the offset state 5.3-7.0, and
+  7.9-9.2 without the weight (seeds 0-7).
   The threshold is a compromise measured both ways: at 2 sigma the ANEES
   stays within 5.5-6.4 but the library controller lost the 55 N head push
   on seed 0 (12 of seeds 0-13 held it, as without the weight, on other
@@ -179,6 +209,10 @@ class PushImmSettings:
         angle_noise: Measurement noise of the angles [rad] (the paper's 0.01).
         force_noise: Measurement noise of the ankle force [N] (the paper's 0.01).
         force_model_std: Linearisation allowance added to the force rows [N].
+        force_bias_std: Standard deviation [N] of ``P0``'s offset of ``f_z`` (the
+            sensor's offset and the model's weight error, which a standing robot
+            cannot tell apart; module docstring).
+        force_bias_walk: Process noise per step on that offset [N] (random walk).
         angle_curvature: Correct the predicted ankle force, and its variance,
             for the force's curvature in the joint angles (second-order
             filter; module docstring).
@@ -210,6 +244,8 @@ class PushImmSettings:
     angle_noise: float = 0.01
     force_noise: float = 0.01
     force_model_std: float = 0.1
+    force_bias_std: float = 5.0
+    force_bias_walk: float = 0.001
     angle_curvature: bool = True
     initial_std: tuple[float, float, float] = (0.003, 0.01, 20.0)
     switch: float = 0.01
@@ -233,6 +269,8 @@ class PushImmSettings:
             self.onset_std,
             self.locate_significance,
             self.push_limit,
+            self.force_bias_std,
+            self.force_bias_walk,
             *self.initial_std,
         )
         if not all(math.isfinite(v) and v > 0.0 for v in positive) or len(self.initial_std) != 3:
@@ -269,10 +307,11 @@ class PushImm:
         s = self.settings = settings or PushImmSettings()
         nq, nx = robot.nq, robot.nx
         self.nq, self.nx, self.ny, self.nz = nq, nx, nx + 2, nq + 2
+        self.nm = nx + 3  # a mode's state (x, b, p, r)
         self.r_max = float(robot.lengths[robot.push_link])
         n = s.locations
         self.locations = np.array([self.r_max]) if n == 1 else np.linspace(0.0, self.r_max, n)
-        nm = nx + 2
+        nm = self.nm
         spacing = self.r_max / max(n - 1, 1)
         self._anchor_var = (0.5 * spacing) ** 2
         self.S = np.diag(
@@ -280,7 +319,7 @@ class PushImm:
                 (
                     np.full(nq, s.angle_std**2),
                     np.full(nx - nq, s.velocity_std**2),
-                    [s.push_std**2, s.location_std**2],
+                    [s.force_bias_walk**2, s.push_std**2, s.location_std**2],
                 )
             )
         )
@@ -293,7 +332,10 @@ class PushImm:
             self._curvature[:] = robot.ankle_force_hessian(upright.x, upright.u)[:, :nq, :nq]
         q0, v0, p0 = s.initial_std
         self.P0 = np.diag(
-            np.concatenate((np.full(nq, q0), np.full(nx - nq, v0), [p0, 0.5 * spacing])) ** 2
+            np.concatenate(
+                (np.full(nq, q0), np.full(nx - nq, v0), [s.force_bias_std, p0, 0.5 * spacing])
+            )
+            ** 2
         )
         self._pi = np.full((n, n), s.switch / max(n - 1, 1))
         np.fill_diagonal(self._pi, 1.0 - s.switch if n > 1 else 1.0)
@@ -303,12 +345,14 @@ class PushImm:
         self._F = np.repeat(np.eye(nm)[None], n, axis=0)
         self._Hs = np.zeros((n, self.nz, nm))
         self._Hs[:, :nq, :nq] = np.eye(nq)
+        self._Hs[:, -1, nx] = 1.0  # f_z's offset
         vmax = 5.0 * robot.v_max
-        # Divergence bounds (3, ny): y from below, y from above, the variances from above.
+        bias_max = 0.25 * robot.total_mass * robot.g
+        # Divergence bounds (3, nm): y from below, y from above, the variances from above.
         self._limits = np.stack(
             (
-                np.concatenate((robot.q_lower - 1.0, -vmax, [-s.push_limit, 0.0])),
-                np.concatenate((robot.q_upper + 1.0, vmax, [s.push_limit, self.r_max])),
+                np.concatenate((robot.q_lower - 1.0, -vmax, [-bias_max, -s.push_limit, 0.0])),
+                np.concatenate((robot.q_upper + 1.0, vmax, [bias_max, s.push_limit, self.r_max])),
                 1e4 * np.diag(self.P0),
             )
         )
@@ -328,7 +372,7 @@ class PushImm:
 
     def reset(self) -> None:
         """Start again upright at rest, no push, every location equally likely."""
-        n, nm = len(self.locations), self.nx + 2
+        n, nm = len(self.locations), self.nm
         self._ys = np.zeros((n, nm))
         self._ys[:, -1] = self.locations
         self._Ps = np.repeat(self.P0[None], n, axis=0)
@@ -353,11 +397,16 @@ class PushImm:
 
     @property
     def covariance(self) -> np.ndarray:
-        """(ny, ny) the mixture's covariance ``sum_j mu_j (P_j + dy_j dy_j')`` about its mean."""
+        """(ny, ny) the mixture's covariance ``sum_j mu_j (P_j + dy_j dy_j')`` of ``(x, p, r)``."""
         dy = self._ys - self._mu @ self._ys
-        return np.einsum("j,jab->ab", self._mu, self._Ps) + np.einsum(
-            "j,ja,jb->ab", self._mu, dy, dy
-        )
+        P = np.einsum("j,jab->ab", self._mu, self._Ps) + np.einsum("j,ja,jb->ab", self._mu, dy, dy)
+        keep = np.r_[: self.nx, self.nx + 1 : self.nm]
+        return P[np.ix_(keep, keep)]
+
+    @property
+    def force_bias(self) -> tuple[float, float]:
+        """The mixture's offset of ``f_z`` [N] and its standard deviation [N]."""
+        return self._bias
 
     # ------------------------------------------------------------------- step
 
@@ -476,6 +525,7 @@ class PushImm:
         q = np.clip(np.where(np.isfinite(q), q, 0.0), self.robot.q_lower, self.robot.q_upper)
         self._ys = np.zeros_like(self._ys)
         self._ys[:, :nq] = q
+        self._ys[:, self.nx] = self._bias[0]  # the sensor's offset outlives a divergence
         self._ys[:, -1] = self.locations
         self._Ps = np.repeat(self.P0[None], n, axis=0)
         self._mu = np.full(n, 1.0 / n)
@@ -486,9 +536,13 @@ class PushImm:
     def _output(
         self, nis: float, e: np.ndarray, used: np.ndarray, dropped: int, gated: int, reinit: bool
     ) -> Estimate:
-        """The :class:`Estimate` of the mixture; ``e`` (nz,) finite and ``used`` (nz,) fresh."""
+        """The :class:`Estimate` of the mixture; ``e`` (nz,) finite and ``used`` (nz,) fresh.
+
+        Its ``y`` and variances are ``(x, p, r)``'s; the offset of ``f_z`` is its
+        ``force_bias`` (and :attr:`force_bias`, with its standard deviation).
+        """
         y, var = np.empty(self.ny), np.empty(self.ny)
-        _combine_kernel(self._mu, self._ys, self._Ps, y, var)
+        self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
         nx = self.nx
         return Estimate(  # positional, in the order of the fields
             y[:nx].copy(),
@@ -504,12 +558,14 @@ class PushImm:
             self.outliers,
             reinit,
             self.resets,
+            self._bias[0],
         )
 
 
 # ------------------------------------------------------------ compiled kernels
 #
-# The IMM's covariance algebra on (modes, ny, ny) stacks: a few dozen NumPy
+# The IMM's covariance algebra on (modes, nm, nm) stacks (written ny below: a
+# mode's state, x, b, p, r, with the push second to last): a few dozen NumPy
 # calls per step on 6 x 6 matrices cost their call overhead, not their
 # arithmetic. Loops over modes, rows and columns, in the notation of the
 # module docstring.
@@ -593,13 +649,13 @@ def _propagate_kernel(
     pushes and clamped locations go to ``p``, ``r`` (n,) as in :func:`_mix_kernel`.
     """
     n, nx = x_next.shape
-    width = jac.shape[2]
+    width, nm = jac.shape[2], F.shape[1]
     for j in range(n):
         for a in range(nx):
             for b in range(nx):
                 F[j, a, b] = jac[j, a, b]
-            F[j, a, nx] = jac[j, a, width - 2]
-            F[j, a, nx + 1] = jac[j, a, width - 1]
+            F[j, a, nm - 2] = jac[j, a, width - 2]
+            F[j, a, nm - 1] = jac[j, a, width - 1]
             ys[j, a] = x_next[j, a]
         Ps[j] = predict_anchored(F[j], Ps[j], S, ys[j], locations[j], anchor_var)
     _push_arguments(ys, r_max, p, r)
@@ -711,10 +767,10 @@ def _update_kernel(
             P = 0.5 * (P + P.T)
         Ps[j] = P
         onto_interval(ys[j], P, 0.0, r_max)
-    nx = ys.shape[1] - 2
+    ip = ys.shape[1] - 2  # the push
     significance = 0.0
     for j in range(n):
-        significance += c[j] * ys[j, nx] * ys[j, nx] / Ps[j, nx, nx]
+        significance += c[j] * ys[j, ip] * ys[j, ip] / Ps[j, ip, ip]
     weight = min(1.0, significance / locate)
     for j in range(n):
         loglik[j] = weight * loglik[j] + math.log(max(c[j], 1e-300))
@@ -752,9 +808,10 @@ def _update_all_kernel(
 ) -> tuple[int, float, int, float, int]:
     """The bank's update: eq. (14), the onset test, the gate, eqs. (17)-(20), the checks.
 
-    ``H`` (n, nz, ny) takes the force rows of ``force_jac`` (n, 2, nx + nu +
-    2) ``[df/dx | df/du | df/dp | df/dr]``; the innovations are ``z - (q,
-    f + df)`` (f (n, 2) [N]), 0 where not ``usable`` (nz,) bool, and each
+    ``H`` (n, nz, nm) takes the force rows of ``force_jac`` (n, 2, nx + nu +
+    2) ``[df/dx | df/du | df/dp | df/dr]`` (its ``f_z`` row keeps the 1 on the
+    offset ``b``); the innovations are ``z - (q, f + df + (0, b))`` (f (n, 2)
+    [N]), 0 where not ``usable`` (nz,) bool, and each
     mode's noise is ``T`` (nz, nz) plus ``dT`` on the force rows: the
     second-order terms of the force's ``curvature`` (2, nq, nq) ``C_i`` in
     the angles, ``df_i = tr(C_i P_qq) / 2`` and ``dT_ik = tr(C_i P_qq C_k
@@ -765,10 +822,10 @@ def _update_all_kernel(
     as predicted; otherwise they weigh fully from a push of ``locate``
     standard deviations [-]. ``rejected`` (nz,) int counts each component's
     consecutive rejections in place; ``used`` (nz,) bool gets the components
-    used. Then :func:`_update_kernel` in place on ``ys`` (n, ny), ``Ps`` (n,
-    ny, ny) and into ``mu`` (n,) (``c`` (n,) the predicted mode
+    used. Then :func:`_update_kernel` in place on ``ys`` (n, nm), ``Ps`` (n,
+    nm, nm) and into ``mu`` (n,) (``c`` (n,) the predicted mode
     probabilities); ``e_mix`` (nz,) gets ``mu @ e`` (non-finite entries 0)
-    and ``q_good`` (nq,) the angles when all were used. ``limits`` (3, ny):
+    and ``q_good`` (nq,) the angles when all were used. ``limits`` (3, nm):
     the divergence bounds of each mode's y from below and above, of its
     variances from above.
 
@@ -781,7 +838,8 @@ def _update_all_kernel(
         best > onset).
     """
     n, nz, ny = H.shape
-    nx, nq = ny - 2, nz - 2
+    nq = nz - 2
+    nx, ip = 2 * nq, ny - 2  # the robot's state, then the offset of f_z; the push at ip
     width = force_jac.shape[2]
     e = np.empty((n, nz))
     Ts = np.empty((n, nz, nz))
@@ -791,8 +849,8 @@ def _update_all_kernel(
         for row in range(2):
             for b in range(nx):
                 H[j, nq + row, b] = force_jac[j, row, b]
-            H[j, nq + row, nx] = force_jac[j, row, width - 2]
-            H[j, nq + row, nx + 1] = force_jac[j, row, width - 1]
+            H[j, nq + row, ip] = force_jac[j, row, width - 2]
+            H[j, nq + row, ip + 1] = force_jac[j, row, width - 1]
         Ts[j] = T
         for row in range(2):
             for a in range(nq):
@@ -810,6 +868,8 @@ def _update_all_kernel(
                 e[j, i] = z[i] - (ys[j, i] if i < nq else f[j, i - nq] + df[i - nq])
             else:
                 e[j, i] = 0.0
+        if usable[nz - 1]:
+            e[j, nz - 1] -= ys[j, nx]  # f_z's offset
     idx = np.flatnonzero(usable)
     best = _nis_kernel(Ps, H, Ts, e, idx) if idx.size else 0.0
     gated_mask = np.zeros(nz, dtype=np.bool_)
@@ -819,7 +879,7 @@ def _update_all_kernel(
         first_gated += gated_mask[i]
     if best > onset or first_gated:
         for j in range(n):
-            Ps[j, nx, nx] += onset_var
+            Ps[j, ip, ip] += onset_var
         gated_mask[:] = False
         _gate_kernel(c, Ps, H, Ts, e, idx, gate1, gated_mask)
     gated = 0
@@ -853,22 +913,29 @@ def _update_all_kernel(
 
 @numba.njit(cache=True)
 def _combine_kernel(
-    mu: np.ndarray, ys: np.ndarray, Ps: np.ndarray, y: np.ndarray, var: np.ndarray
-) -> None:
-    """The mixture's mean ``y = sum_j mu_j y_j`` (ny,) and variances ``var`` (ny,).
+    mu: np.ndarray, ys: np.ndarray, Ps: np.ndarray, skip: int, y: np.ndarray, var: np.ndarray
+) -> tuple[float, float]:
+    """The mixture's mean ``sum_j mu_j y_j`` and variances, component ``skip`` apart.
 
     ``var = sum_j mu_j (diag P_j + (y_j - y)^2)`` from ``mu`` (n,), ``ys``
-    (n, ny) and ``Ps`` (n, ny, ny).
+    (n, nm) and ``Ps`` (n, nm, nm), into ``y`` and ``var`` (nm - 1,) without
+    component ``skip`` (the offset of ``f_z``), whose mean and standard
+    deviation are returned.
     """
-    n, ny = ys.shape
-    for a in range(ny):
+    n, nm = ys.shape
+    skipped = (0.0, 0.0)
+    for a in range(nm):
+        mean = 0.0
+        for j in range(n):
+            mean += mu[j] * ys[j, a]
         acc = 0.0
         for j in range(n):
-            acc += mu[j] * ys[j, a]
-        y[a] = acc
-    for a in range(ny):
-        acc = 0.0
-        for j in range(n):
-            d = ys[j, a] - y[a]
+            d = ys[j, a] - mean
             acc += mu[j] * (Ps[j, a, a] + d * d)
-        var[a] = acc
+        if a == skip:
+            skipped = (mean, math.sqrt(acc))
+        else:
+            k = a if a < skip else a - 1
+            y[k] = mean
+            var[k] = acc
+    return skipped

@@ -24,6 +24,7 @@ push_location/estimate      1        r_hat [m]
 measurement/force           2        measured ankle force (f_x, f_z) [N]
 estimate/covariance         nx + 2   diagonal of the EKF covariance P(k|k)
 estimate/nis                1        normalised innovation squared
+estimate/force_bias         1        the estimated offset of the measured f_z [N]
 estimate/faults             3        components dropped, components gated, re-initialised (0/1)
 library/choice              2        trajectory index, knot index (-1: none)
 qp/active                   limits   1 where the command sits on a limit (names logged static)
@@ -41,7 +42,7 @@ robot/foot                  strip    the sole (static)
 Recording stays cheap for the loop: :meth:`Recording.log_step` writes into
 preallocated arrays; every ``chunk`` steps the rows are copied aside, and each
 later step turns one entity's rows into columns and sends them with
-``rr.send_columns`` (so no step pays for a whole chunk: building all 28 at once
+``rr.send_columns`` (so no step pays for a whole chunk: building them all at once
 took about 10 ms, building the stick figure from a list of strips alone 10 to
 30 ms, from one (n, nq + 1, 3) array 0.3 ms); :meth:`Recording.close` sends
 the rest.
@@ -126,6 +127,7 @@ def _scalar_entities(robot: Robot) -> dict[str, list[str]]:
             "var r",
         ],
         "estimate/nis": ["nis"],
+        "estimate/force_bias": ["f_z offset"],
         "estimate/faults": ["dropped", "gated", "reinitialised"],
         "library/choice": ["trajectory", "knot"],
         "qp/active": list(limit_names(robot)),
@@ -240,6 +242,7 @@ class Recording:
             "push_hat": 2,
             "P_diag": nx + 2,
             "nis": 1,
+            "force_bias": 1,
             "faults": 3,
             "choice": 2,
             "active": len(self._series["qp/active"]),
@@ -309,6 +312,7 @@ class Recording:
         b["push_hat"][i] = (info.p_hat, info.r_hat)
         b["P_diag"][i] = info.P_diag
         b["nis"][i, 0] = info.nis
+        b["force_bias"][i, 0] = info.force_bias
         b["faults"][i] = (info.dropped, info.gated, float(info.reinitialised))
         b["choice"][i] = (info.traj, info.knot)
         b["active"][i] = [1.0 if name in info.active else 0.0 for name in self._active_names]
@@ -391,6 +395,7 @@ class Recording:
             "measurement/force": b["z"][:, nq:],
             "estimate/covariance": b["P_diag"],
             "estimate/nis": b["nis"],
+            "estimate/force_bias": b["force_bias"],
             "estimate/faults": b["faults"],
             "library/choice": b["choice"],
             "qp/active": b["active"],

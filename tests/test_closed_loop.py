@@ -5,12 +5,16 @@ of the simulated robot (RK4 at 1 kHz, the paper's sensor noise) and estimates
 the state and the push itself.
 """
 
+import re
+
+import numpy as np
 import pytest
 
 import rt_balance as rb
 from rt_balance.loop import run
 from rt_balance.plant import PushProfile, SimulatedRobot
 from rt_balance.push_imm import PushImm
+from rt_balance.robot import bundled_urdf
 
 ROBOT = rb.Robot.paper()
 HEAD = ROBOT.head
@@ -70,3 +74,72 @@ def test_library_on_the_true_state_holds_a_backward_head_push(library):
     ctrl = rb.BalanceController(ROBOT, library, use_truth=True)
     summary = run(SimulatedRobot(ROBOT, push, seed=0), ctrl, 500, robot=ROBOT)
     assert summary.balanced, f"fell at {summary.fell_at} s, {summary.reason}"
+
+
+class _OffsetSensor:
+    """A simulated robot whose ankle force reads ``offset`` (nz,) more: a sensor's bias."""
+
+    def __init__(self, sim: SimulatedRobot, offset: np.ndarray) -> None:
+        self.sim, self.offset, self.T = sim, offset, sim.T
+
+    def reset(self) -> np.ndarray:
+        return self.sim.reset() + self.offset
+
+    def apply(self, u: np.ndarray) -> np.ndarray:
+        return self.sim.apply(u) + self.offset
+
+    def __getattr__(self, name: str):
+        return getattr(self.sim, name)
+
+
+def _scaled_masses(scale: float) -> rb.Robot:
+    """The paper's robot with every link's mass and inertia times ``scale``."""
+    text = bundled_urdf("two_link").read_text()
+
+    def times(m: re.Match) -> str:
+        return f'{m.group(1)}"{float(m.group(2)) * scale:.6f}"'
+
+    text = re.sub(r'(mass value=|i[xyz]{2}=)"([0-9.eE+-]+)"', times, text)
+    return rb.Robot.from_text(text)
+
+
+@pytest.mark.parametrize("p", [0.0, 42.0])
+@pytest.mark.parametrize(
+    "plant",
+    [
+        "f_z reads 2 N more",
+        "f_z reads 2 N less",
+        "f_z reads 5 N more",
+        "1 % heavier",
+        "1 % lighter",
+    ],
+)
+def test_holds_on_a_robot_that_is_not_its_model(library, plant, p):
+    """Standing, and the paper's 42 N head push, when the robot is not the model.
+
+    A force sensor's offset and a weight error (a mass or ``g`` off) move the
+    measured ``f_z``, which upright at rest the model says to within its 0.1 N
+    allowance; without the bank's offset state a 0.5 N offset, or ``g`` =
+    9.80665 against the model's 9.81, made the controller fall standing still
+    (rt_balance/push_imm.py). Here the offset is estimated to 0.3 N (the
+    weight error of 1 % is 4.80 N). With 5 N more the 42 N push held only
+    once the torque QP's force took the offset off the measured one (the
+    foot tilted at 0.06 s on seeds 0-2).
+    """
+    push = PushProfile.constant(p, HEAD)
+    offset = np.zeros(ROBOT.nq + 2)
+    bias = 0.0
+    if plant.startswith("f_z"):
+        bias = float(plant.split()[2]) * (1.0 if "more" in plant else -1.0)
+        offset[-1] = bias
+        backend = _OffsetSensor(SimulatedRobot(ROBOT, push, seed=0), offset)
+    else:
+        scale = 1.01 if "heavier" in plant else 0.99
+        body = _scaled_masses(scale)
+        bias = (scale - 1.0) * ROBOT.total_mass * ROBOT.g
+        backend = SimulatedRobot(body, push, seed=0)
+    ctrl = rb.BalanceController(ROBOT, library)
+    summary = run(backend, ctrl, 300, robot=ROBOT)
+    assert summary.balanced, f"{plant}, {p} N: fell at {summary.fell_at} s, {summary.reason}"
+    assert ctrl.estimator.force_bias[0] == pytest.approx(bias, abs=0.3)
+    assert abs(summary.p_hat - p) <= 2.0

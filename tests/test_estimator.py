@@ -495,8 +495,10 @@ def imm_nees_runs(runs, steps, seed=0):
     its state moves by RK4 over T (the bank's prediction) plus the bank's
     process noise ``S`` (1e-4 rad, 1e-3 rad/s), the push and its location as
     random walks of ``S`` (1 N, 0.01 m a step, ``r`` kept on the link), and it
-    is measured with the paper's ``T`` (0.01 rad, 0.01 N): the bank's 0.1 N
-    force allowance is its own. The bank's ``P0`` allows a 20 N push already
+    is measured with the paper's ``T`` (0.01 rad, 0.01 N) and an offset of
+    ``f_z`` drawn from ``P0`` (2 N) that random-walks as ``S`` says (0.01 N a
+    step): the bank's 0.1 N force allowance is its own. The NEES is over
+    ``(x, p, r)``, the estimate's ``y``. The bank's ``P0`` allows a 20 N push already
     acting, which this truth has not: its first steps are conservative. The
     true push is cancelled at the joints and an LQR on the true state (upright,
     unclipped) keeps the robot standing. The NEES is the error's against the
@@ -511,20 +513,22 @@ def imm_nees_runs(runs, steps, seed=0):
     for i in range(runs):
         imm = PushImm(ROBOT)
         LS = np.linalg.cholesky(imm.S)
-        y = np.sqrt(np.diag(imm.P0)) * rng.standard_normal(imm.ny)
+        y = np.sqrt(np.diag(imm.P0)) * rng.standard_normal(imm.nm)  # (x, b, p, r)
         y[-2] = 0.0
         y[-1] = min(max(y[-1] + rng.choice(imm.locations), 0.0), HEAD)
         u = np.zeros(ROBOT.nu)
         for k in range(steps):
-            x = ROBOT.predict_derivatives(y[:4], u, y[4], y[5]).x_next
-            y = np.concatenate((x, y[4:])) + LS @ rng.standard_normal(imm.ny)
-            y[5] = min(max(y[5], 0.0), HEAD)
-            z = np.concatenate((y[:2], ROBOT.ankle_force(y[:4], u, y[4], y[5])))
+            x = ROBOT.predict_derivatives(y[:4], u, y[5], y[6]).x_next
+            y = np.concatenate((x, y[4:])) + LS @ rng.standard_normal(imm.nm)
+            y[6] = min(max(y[6], 0.0), HEAD)
+            force = ROBOT.ankle_force(y[:4], u, y[5], y[6])
+            force[1] += y[4]  # f_z's offset
+            z = np.concatenate((y[:2], force))
             est = imm.step(u, z + SIGMA * rng.standard_normal(4))
-            err = y - est.y
+            err = np.delete(y, 4) - est.y
             nees[i, k] = err @ np.linalg.solve(imm.covariance, err)
             push = (
-                ROBOT.static_torque(y[:2], 0.0, 0.0)[0] - ROBOT.static_torque(y[:2], y[4], y[5])[0]
+                ROBOT.static_torque(y[:2], 0.0, 0.0)[0] - ROBOT.static_torque(y[:2], y[5], y[6])[0]
             )
             u = -push - law.K @ y[:4]
     return nees
@@ -534,9 +538,10 @@ def imm_nees_runs(runs, steps, seed=0):
 def test_push_imm_nees_inside_chi_square_bounds_over_50_runs(seed):
     """The bank's time-averaged ANEES over 50 runs of its own model inside its 95% bounds.
 
-    The truth is :func:`imm_nees_runs`'. Measured (seeds 0-23): 5.3-7.0,
-    inside [5.08, 7.00] on 23 of the 24 seeds (seed 18: 7.02), step by step
-    3.3-12.0 (seeds 0-2: 3.8-7.8); before the likelihoods' weight by the
+    The truth is :func:`imm_nees_runs`'. Measured (seeds 0-23): 5.00-6.99,
+    inside [5.08, 7.00] on 22 of the 24 seeds (seeds 3 and 23: 5.00, 5.06),
+    step by step 3.6-17.0 (seeds 0-2: 4.1-9.9); before the offset of ``f_z``
+    was a state (and the truth had none) 5.3-7.0; before the likelihoods' weight by the
     push's significance (``PushImmSettings.locate_significance``, seeds 0-7)
     7.9-9.2, step by step up to 14.7, from runs where the mode probabilities
     settled on a wrong location while the push was too small to locate. Checked here:
@@ -687,8 +692,8 @@ def test_push_imm_second_order_force_terms(locations):
         P = on.P0.copy()
         P[-1, -1] += w @ (on.locations - r_mix) ** 2
         pred = robot.predict_derivatives(np.zeros(nx), u, 0.0, r_mix)
-        F = np.eye(nx + 2)
-        F[:nx, :nx], F[:nx, nx], F[:nx, nx + 1] = pred.fx, pred.fp, pred.fr
+        F = np.eye(nx + 3)  # (x, b, p, r): b the offset of f_z
+        F[:nx, :nx], F[:nx, -2], F[:nx, -1] = pred.fx, pred.fp, pred.fr
         P = F @ P @ F.T + on.S
         r_anchored = r_mix + P[-1, -1] * (on.locations[j] - r_mix) / (P[-1, -1] + anchor_var)
         P -= np.outer(P[-1], P[-1]) / (P[-1, -1] + anchor_var)
@@ -696,9 +701,10 @@ def test_push_imm_second_order_force_terms(locations):
         Pqq = P[:nq, :nq]
         df = 0.5 * np.einsum("iab,ba->i", C, Pqq)
         dT = 0.5 * np.einsum("iab,bc,kcd,da->ik", C, Pqq, C, Pqq)
-        H = np.zeros((nq + 2, nx + 2))
+        H = np.zeros((nq + 2, nx + 3))
         H[:nq, :nq] = np.eye(nq)
-        H[nq:, :nx], H[nq:, nx], H[nq:, nx + 1] = force.dx, force.dp, force.dr
+        H[nq:, :nx], H[nq:, -2], H[nq:, -1] = force.dx, force.dp, force.dr
+        H[-1, nx] = 1.0
         S_innov = H @ P @ H.T + on.T
         S_innov[nq:, nq:] += dT
         e = np.concatenate((np.zeros(nq), -df))
