@@ -102,7 +102,13 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   as before), and an ``f_x`` reading 2 N high under it holds 7 of seeds 0-9
   (9 before). The price on the nominal robot: 134 of 160 runs held instead
   of 140 (the runs of the curvature's bullet above; a change of 0.0001 N to
-  the force allowance alone gives 138-139), three-link human 61 of 84 instead of 63.
+  the force allowance alone gives 138-139), three-link human 61 of 84 instead
+  of 63 in those 3 s runs, but in 5 s runs at 7 and 13 N (seeds 0-5) 6 of 12
+  instead of 10: its estimate of the knee leans on ``f_z`` at the 0.01 N
+  level, and the offset's uncertainty (0.03 N after 0.5 s, 0.013 N after
+  2 s) takes some of that (a prior of 0.02 N gave 9 of 12, but covers no
+  weight error). The report's three-link row shows it (4.4 N held with the
+  IMM on seed 0, 18.5 N before).
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
   squared exceeds the ``onset_probability`` chi-square quantile, or a
   component would fail the gate, the update is redone with the push variance
