@@ -178,6 +178,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"duration {args.duration:g} s must lie in (0, 3600] s")
     if args.noise < 0.0 or not math.isfinite(args.noise):
         raise UsageError(f"noise {args.noise:g} must be finite and non-negative")
+    if len(args.force_offset) != 2:
+        raise UsageError(f"--force-offset needs 2 forces (f_x, f_z), got {len(args.force_offset)}")
     profile = _profile(args, robot)
     if args.library is not None and not Path(args.library).is_file():
         raise UsageError(f"library file not found: {args.library}")
@@ -196,6 +198,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             seed=args.seed,
             noise_std=args.noise,
             tilt_tolerance=args.tilt_tolerance,
+            force_offset=tuple(args.force_offset),
         )
         controller = _controller(args, robot)
         summary = run(
@@ -470,6 +473,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     run.add_argument(
         "--noise", type=float, default=0.01, help="sensor noise std on every channel (default 0.01)"
+    )
+    run.add_argument(
+        "--force-offset",
+        type=_floats,
+        default=[0.0, 0.0],
+        help="offset of the ankle-force sensor (f_x, f_z) [N] added to every reading "
+        "(--force-offset=0,2; default 0,0)",
     )
     run.add_argument(
         "--tilt-tolerance",

@@ -192,6 +192,8 @@ class SimulatedRobot:
             CoP a fraction of a millimetre past the toe for a few milliseconds
             turns the foot by a negligible angle; this lets a study say how much
             such excursions matter. The foot lifting is a fall whatever it is.
+        force_offset: ``(f_x, f_z)`` [N] added to every measured ankle force: a
+            force sensor's offset (the robot is still the model).
     """
 
     robot: Robot
@@ -201,6 +203,7 @@ class SimulatedRobot:
     substeps: int = 10
     x0: np.ndarray | None = None
     tilt_tolerance: float = 0.0
+    force_offset: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         robot = self.robot
@@ -216,6 +219,10 @@ class SimulatedRobot:
         if not np.all(np.isfinite(std)) or np.any(std < 0.0):
             raise ValueError(f"noise_std must be finite and non-negative, got {self.noise_std}.")
         self._std = std
+        offset = np.asarray(self.force_offset, dtype=float)
+        if offset.shape != (2,) or not np.all(np.isfinite(offset)):
+            raise ValueError(f"force_offset must be two finite forces, not {self.force_offset}.")
+        self._offset = np.concatenate((np.zeros(robot.nq), offset))
         if self.push.v0 is not None and len(self.push.v0) != robot.nv:
             raise ValueError(f"initial velocity needs {robot.nv} values, got {len(self.push.v0)}.")
         for _, _, p, r in self.push.pulses:
@@ -340,7 +347,7 @@ class SimulatedRobot:
             log.info("fell at %.3f s: %s", t, reason)
 
     def _measure(self) -> np.ndarray:
-        """z(k) = (q(k), f(x(k), u(k-1), p(k), r(k))) + noise."""
+        """z(k) = (q(k), f(x(k), u(k-1), p(k), r(k)) + force_offset) + noise."""
         robot = self.robot
         p, r = self.push.at(self.k * self.T)
         try:
@@ -348,7 +355,7 @@ class SimulatedRobot:
         except ValueError:
             f = np.full(2, math.nan)
         z = np.concatenate((self.x[: robot.nq], f))
-        return z + self._std * self._rng.standard_normal(self.nz)
+        return z + self._offset + self._std * self._rng.standard_normal(self.nz)
 
 
 @dataclass

@@ -61,6 +61,7 @@ def test_run_profiles_and_the_realtime_clock(capsys):
         ["--profile", "pulse", "--push", "30", "--pulse", "0.2"],
         ["--profile", "sequence", "--sequence", "5,10", "--hold", "0.1"],
         ["--profile", "impulse", "--velocity=-0.2,0"],
+        ["--force-offset=0.5,-2"],
     ):
         code = main(
             ["run", "--controller", "lqr", "--truth", "--duration", "0.3", "--no-record", *extra]
@@ -98,6 +99,7 @@ def test_run_profiles_and_the_realtime_clock(capsys):
         (["run", "--controller", "fancy"], "invalid choice"),
         (["run", "--profile", "impulse", "--velocity", "1,2,3"], "needs 2 joint velocities"),
         (["run", "--sequence", "1,x"], "not a comma-separated list"),
+        (["run", "--force-offset", "2"], "needs 2 forces"),
         (["view", "/no/such/run.rrd"], "recording not found"),
         ([], "required"),
     ],

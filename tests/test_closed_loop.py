@@ -7,7 +7,6 @@ the state and the push itself.
 
 import re
 
-import numpy as np
 import pytest
 
 import rt_balance as rb
@@ -76,22 +75,6 @@ def test_library_on_the_true_state_holds_a_backward_head_push(library):
     assert summary.balanced, f"fell at {summary.fell_at} s, {summary.reason}"
 
 
-class _OffsetSensor:
-    """A simulated robot whose ankle force reads ``offset`` (nz,) more: a sensor's bias."""
-
-    def __init__(self, sim: SimulatedRobot, offset: np.ndarray) -> None:
-        self.sim, self.offset, self.T = sim, offset, sim.T
-
-    def reset(self) -> np.ndarray:
-        return self.sim.reset() + self.offset
-
-    def apply(self, u: np.ndarray) -> np.ndarray:
-        return self.sim.apply(u) + self.offset
-
-    def __getattr__(self, name: str):
-        return getattr(self.sim, name)
-
-
 def _scaled_masses(scale: float) -> rb.Robot:
     """The paper's robot with every link's mass and inertia times ``scale``."""
     text = bundled_urdf("two_link").read_text()
@@ -127,12 +110,9 @@ def test_holds_on_a_robot_that_is_not_its_model(library, plant, p):
     foot tilted at 0.06 s on seeds 0-2).
     """
     push = PushProfile.constant(p, HEAD)
-    offset = np.zeros(ROBOT.nq + 2)
-    bias = 0.0
     if plant.startswith("f_z"):
         bias = float(plant.split()[2]) * (1.0 if "more" in plant else -1.0)
-        offset[-1] = bias
-        backend = _OffsetSensor(SimulatedRobot(ROBOT, push, seed=0), offset)
+        backend = SimulatedRobot(ROBOT, push, seed=0, force_offset=(0.0, bias))
     else:
         scale = 1.01 if "heavier" in plant else 0.99
         body = _scaled_masses(scale)

@@ -90,6 +90,22 @@ def test_measurement_timing_convention():
         u = u + 1.0
 
 
+def test_force_offset_is_added_to_every_force_reading():
+    """A sensor's offset: the measured force moves by it, the angles and the robot do not."""
+    push = PushProfile.constant(20.0, HEAD)
+    plain = SimulatedRobot(ROBOT, push, noise_std=0.0)
+    biased = SimulatedRobot(ROBOT, push, noise_std=0.0, force_offset=(0.5, -2.0))
+    za, zb = plain.reset(), biased.reset()
+    u = np.array([3.0, -4.0])
+    for _ in range(3):
+        np.testing.assert_allclose(zb - za, [0.0, 0.0, 0.5, -2.0], atol=1e-12)
+        za, zb = plain.apply(u), biased.apply(u)
+    np.testing.assert_array_equal(plain.x, biased.x)
+    for bad in ((1.0,), (0.0, math.nan)):
+        with pytest.raises(ValueError, match="force_offset"):
+            SimulatedRobot(ROBOT, push, force_offset=bad)
+
+
 def test_noise_has_the_papers_covariance_and_is_seeded():
     x0 = np.zeros(ROBOT.nx)
     zs = []
