@@ -24,6 +24,8 @@ The experiments (paper figure numbers):
 * The largest constant head push each controller holds, forward and backward:
   LQR gain scheduling, the library controller, and the best any controller could
   do (the bisection limit).
+* Beyond the paper (:mod:`rt_balance.mismatch`): the library controller on a
+  robot that is not its model (force-sensor offsets, mass errors).
 * Beyond the paper (issue 8, :mod:`rt_balance.three_link`): the three-link human
   (ankle, knee, hip) beside the two-link human of the same mass and height:
   bisection limits, the squat strategy, its library, held push and step time.
@@ -122,6 +124,8 @@ class ExperimentConfig:
             goes without the others.
         seed: Seed of the sensor noise.
         frame_period: Time between stick-figure frames [s] (the paper's 0.3 s).
+        mismatch_seeds: Seeds of the runs on a robot that is not the model
+            (:mod:`rt_balance.mismatch`). mismatch_duration: Their length [s].
     """
 
     quick: bool = False
@@ -139,6 +143,8 @@ class ExperimentConfig:
     compute_limits: bool = True
     seed: int = 0
     frame_period: float = 0.3
+    mismatch_seeds: tuple[int, ...] = (0, 1, 2)
+    mismatch_duration: float = 3.0
 
     @classmethod
     def for_run(cls, quick: bool) -> ExperimentConfig:
@@ -154,6 +160,8 @@ class ExperimentConfig:
             fig17_points=1,
             fig17_fraction=0.6,
             hold_duration=2.5,
+            mismatch_seeds=(0,),
+            mismatch_duration=1.0,
             limit_tol=4.0,
             bisection_tol=2.0,
             limit_controllers=("lqr_truth", "library_truth", "library_ekf"),
@@ -769,7 +777,7 @@ def reproduce(
     t_start = time.perf_counter()
     cfg = ExperimentConfig.for_run(bool(quick))
     staging = _Staging(Path(out_dir))
-    stages = _Stages(10 if three_link else 9, progress)
+    stages = _Stages(11 if three_link else 10, progress)
     try:
         robot = robot or Robot.paper()
         targets = _Targets(robot, Cost.paper(robot))
@@ -844,6 +852,12 @@ def reproduce(
                 robot, library, cfg, limits, targets, OptimalController, library_ctrl
             )
             plots.fig17(results["fig17"], "fig17_cost.png")
+        with stages.stage("a robot that is not its model: sensor offsets, mass errors"):
+            from rt_balance.mismatch import mismatch_section
+
+            results["mismatch"] = mismatch_section(
+                robot, library, seeds=cfg.mismatch_seeds, duration=cfg.mismatch_duration
+            )
         if three_link:
             with stages.stage("three-link human: limits, squat, library (issue 8)"):
                 from rt_balance import three_link as tl
@@ -1479,6 +1493,10 @@ def _markdown(results: dict[str, Any]) -> str:
         for fig, (kind, plot) in zip(figs, entry["plots"].items(), strict=True):
             label = f"Fig. {fig}: {kind}" if fig else kind
             lines.append(f"![{label}]({plot})")
+    if "mismatch" in results:
+        from rt_balance import mismatch
+
+        lines += mismatch.markdown(results["mismatch"])
     if "three_link" in results:
         from rt_balance.three_link import markdown
 

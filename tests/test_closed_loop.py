@@ -5,15 +5,13 @@ of the simulated robot (RK4 at 1 kHz, the paper's sensor noise) and estimates
 the state and the push itself.
 """
 
-import re
-
 import pytest
 
 import rt_balance as rb
 from rt_balance.loop import run
+from rt_balance.mismatch import scaled_masses
 from rt_balance.plant import PushProfile, SimulatedRobot
 from rt_balance.push_imm import PushImm
-from rt_balance.robot import bundled_urdf
 
 ROBOT = rb.Robot.paper()
 HEAD = ROBOT.head
@@ -75,17 +73,6 @@ def test_library_on_the_true_state_holds_a_backward_head_push(library):
     assert summary.balanced, f"fell at {summary.fell_at} s, {summary.reason}"
 
 
-def _scaled_masses(scale: float) -> rb.Robot:
-    """The paper's robot with every link's mass and inertia times ``scale``."""
-    text = bundled_urdf("two_link").read_text()
-
-    def times(m: re.Match) -> str:
-        return f'{m.group(1)}"{float(m.group(2)) * scale:.6f}"'
-
-    text = re.sub(r'(mass value=|i[xyz]{2}=)"([0-9.eE+-]+)"', times, text)
-    return rb.Robot.from_text(text)
-
-
 @pytest.mark.parametrize("p", [0.0, 42.0])
 @pytest.mark.parametrize(
     "plant",
@@ -115,7 +102,7 @@ def test_holds_on_a_robot_that_is_not_its_model(library, plant, p):
         backend = SimulatedRobot(ROBOT, push, seed=0, force_offset=(0.0, bias))
     else:
         scale = 1.01 if "heavier" in plant else 0.99
-        body = _scaled_masses(scale)
+        body = scaled_masses(ROBOT, scale)
         bias = (scale - 1.0) * ROBOT.total_mass * ROBOT.g
         backend = SimulatedRobot(body, push, seed=0)
     ctrl = rb.BalanceController(ROBOT, library)
@@ -123,3 +110,15 @@ def test_holds_on_a_robot_that_is_not_its_model(library, plant, p):
     assert summary.balanced, f"{plant}, {p} N: fell at {summary.fell_at} s, {summary.reason}"
     assert ctrl.estimator.force_bias[0] == pytest.approx(bias, abs=0.3)
     assert abs(summary.p_hat - p) <= 2.0
+
+
+def test_scaled_masses_scale_the_weight_and_nothing_else():
+    body = scaled_masses(ROBOT, 1.02)
+    assert body.total_mass == pytest.approx(1.02 * ROBOT.total_mass, rel=1e-9)
+    for a, b in zip(ROBOT.model.inertias[1:], body.model.inertias[1:], strict=True):
+        assert b.mass == pytest.approx(1.02 * a.mass, rel=1e-9)
+        assert b.lever == pytest.approx(a.lever, abs=1e-12)
+        assert b.inertia == pytest.approx(1.02 * a.inertia, rel=1e-9)
+    assert list(body.lengths) == list(ROBOT.lengths) and body.model_hash != ROBOT.model_hash
+    with pytest.raises(ValueError, match="mass scale"):
+        scaled_masses(ROBOT, 0.0)
