@@ -81,6 +81,8 @@ class RunSummary:
         qp_fallbacks: Steps whose torque came from the QP's fallback.
         recording: The recording file, or None.
         clock: Which clock ran the loop.
+        force_bias: The estimator's final offset of the measured f_z [N] (0
+            without one).
     """
 
     balanced: bool
@@ -101,6 +103,7 @@ class RunSummary:
     qp_fallbacks: int
     recording: Path | None
     clock: str
+    force_bias: float = 0.0
 
     def text(self) -> str:
         """A few lines for a terminal."""
@@ -115,7 +118,8 @@ class RunSummary:
                 f" (true {self.p_true:.2f} N at {self.r_true:.3f} m)"
                 if math.isfinite(self.p_true)
                 else ""
-            ),
+            )
+            + f"; f_z offset {self.force_bias:+.2f} N",
             f"total cost (eq. 1) {self.cost:.3f}",
             f"controller step p50 {self.step_p50 * 1e3:.3f} ms, p99 {self.step_p99 * 1e3:.3f} ms;"
             f" cycle p99 {self.cycle_p99 * 1e3:.3f} ms",
@@ -288,4 +292,5 @@ def _summary(
         qp_fallbacks=int(getattr(controller, "fallbacks", 0)),
         recording=path,
         clock=clock,
+        force_bias=float(getattr(est, "force_bias", 0.0)),
     )

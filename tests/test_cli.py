@@ -56,6 +56,16 @@ def test_run_reports_a_fall(tmp_path, capsys):
     assert "recording off" in text
 
 
+def test_run_with_a_force_offset_reports_its_estimate(capsys):
+    """The default controller finds the sensor's offset of f_z and the summary says it."""
+    code = main(["run", "--force-offset=0,2", "--duration", "0.5", "--no-record"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "balanced for 0.50 s" in text
+    offset = float(text.split("f_z offset ")[1].split(" N")[0])
+    assert offset == pytest.approx(2.0, abs=0.1)
+
+
 def test_run_profiles_and_the_realtime_clock(capsys):
     for extra in (
         ["--profile", "pulse", "--push", "30", "--pulse", "0.2"],
