@@ -119,7 +119,7 @@ class RunSummary:
                 if math.isfinite(self.p_true)
                 else ""
             )
-            + f"; f_z offset {self.force_bias:+.2f} N",
+            + f"; f_z offset {round(self.force_bias, 2) + 0.0:+.2f} N",  # no "-0.00"
             f"total cost (eq. 1) {self.cost:.3f}",
             f"controller step p50 {self.step_p50 * 1e3:.3f} ms, p99 {self.step_p99 * 1e3:.3f} ms;"
             f" cycle p99 {self.cycle_p99 * 1e3:.3f} ms",
