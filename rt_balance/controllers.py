@@ -240,18 +240,20 @@ class _Base:
             u_des, traj, knot = self.u_prev.copy(), -1, -1
             x_bar, u_bar = np.full(self.robot.nx, math.nan), np.full(self.robot.nu, math.nan)
         nq = self.robot.nq
+        force_bias = float(getattr(est, "force_bias", 0.0))
         used = getattr(est, "used", None)
         if used is None:  # an estimator that does not say: the measured force is not trusted
             used, f_measured = np.ones(self.nz, dtype=bool), None
         else:
             used = np.asarray(used, dtype=bool)
             trusted = used.shape == (self.nz,) and all(used[nq:].tolist())
-            f_measured = z[nq:].copy() if trusted else None
-            if f_measured is not None:
+            f_measured = None
+            if trusted:
                 # An offset of f_z is the sensor's (the foot bears the model's
                 # force) or the weight's (it bears the measured one): the QP
                 # takes the smaller, the tighter for every foot row.
-                f_measured[-1] -= max(float(getattr(est, "force_bias", 0.0)), 0.0)
+                f_measured = z[nq:].copy()
+                f_measured[-1] -= max(force_bias, 0.0)
         res: QpResult = self.qp.solve(u_des, x_hat, p_hat, r_hat, self.u_prev, f_measured)
         u = res.u
         self.last = StepInfo(
@@ -276,7 +278,7 @@ class _Base:
             res.status,
             res.fallback,
             time.perf_counter() - t0,
-            float(getattr(est, "force_bias", 0.0)),
+            force_bias,
         )
         self.u_prev = u
         self.k += 1

@@ -20,6 +20,7 @@ left to the push estimate.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from typing import Any
@@ -70,7 +71,7 @@ def scaled_masses(robot: Robot, scale: float) -> Robot:
     Raises:
         ValueError: ``scale`` is not a positive finite factor.
     """
-    if not (scale > 0.0 and scale < float("inf")):
+    if not (math.isfinite(scale) and scale > 0.0):
         raise ValueError(f"the mass scale must be positive and finite, got {scale}.")
 
     def times(m: re.Match) -> str:

@@ -156,8 +156,9 @@ pulse). Started with a push already acting (``P0``'s 20 N), the first steps
 are over-confident: the ANEES of 50 runs from a push drawn from ``P0`` is
 8-12, from the ankle force's velocity-squared terms while the push is still
 tens of newtons off. Four modes cost about three EKF steps
-(benchmarks/bench_estimator.py), most of it the per-mode ABA derivatives and
-the calls into them.
+(benchmarks/bench_estimator.py): half of it the bank's Pinocchio calls (one
+per RK4 stage and one for the forces, every mode at once), half this
+module's algebra and the calls into it.
 
 Hardening as in :class:`~rt_balance.estimator.Ekf`: Joseph-form updates kept
 symmetric; non-finite, absurd or stuck components dropped; a component whose

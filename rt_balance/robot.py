@@ -56,7 +56,7 @@ TIME_STEP = 0.01
 _AXIS = np.array([0.0, -1.0, 0.0])
 
 _KNOT_CHUNK = 16
-"""Knots per bank of Pinocchio ``Data`` in :meth:`Robot.trajectory_derivatives`."""
+"""Knots per bank (one Pinocchio call, :class:`_Bank`) in :meth:`Robot.trajectory_derivatives`."""
 
 _HESSIAN_STEP = 1e-5
 """Central-difference step of :meth:`Robot.ankle_force_hessian` [rad, rad/s]."""
@@ -190,7 +190,7 @@ class Robot:
     """A planar serial chain on a foot, with its limits, push and dynamics.
 
     Build it with :meth:`paper` or :meth:`from_urdf`. One instance keeps one
-    Pinocchio ``Data`` (and one per point of each filter bank, :class:`_Bank`):
+    Pinocchio ``Data`` (and one per bank size, on its tree of copies, :class:`_Bank`):
     it is not safe to share across threads.
 
     Attributes:
@@ -618,11 +618,12 @@ class Robot:
     ) -> None:
         """:meth:`predict_derivatives_many` into preallocated arrays, for a bank of filters.
 
-        The same arithmetic, without allocation: into ``x_next`` (n, nx) and
-        ``jac`` (n, nx, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and
-        ``r`` (n,) must have their shapes. Each point has its own Pinocchio
-        ``Data`` (:class:`_Bank`), so one compiled call splits every state and
-        one steps them all, around one ABA-derivatives call per point.
+        The same computation (its sums in another order, to 1 ulp), without
+        allocation: into ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2).
+        ``xs`` (n, nx), ``u`` (nu,), ``p`` and ``r`` (n,) must have their
+        shapes. One compiled call splits every state, one Pinocchio call on the
+        bank's tree (:class:`_Bank`) evaluates all the points, and one compiled
+        call steps them all (and one Pinocchio call per further RK4 stage).
 
         Raises:
             ValueError: As :meth:`predict_derivatives_many`, for a non-finite
