@@ -168,6 +168,7 @@ def main(runs: int) -> None:
         ddp.rollout(1.0)
 
     def exact_iteration():
+        ddp.second_at = None  # every knot's second derivatives, as in a first exact iteration
         ddp.linearise(second_order=True)
         ddp.backward(*ddp.cost_terms())
         ddp.rollout(1.0)

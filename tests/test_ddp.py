@@ -10,6 +10,7 @@ from rt_balance.trajopt.ddp import (
     DdpSettings,
     _command_kernel,
     _Ddp,
+    _Rollout,
     _Step,
     policy_rollout,
     solve_ddp,
@@ -131,6 +132,19 @@ def test_combined_robot_calls_match_the_per_knot_ones(robot):
         robot.trajectory_derivatives(np.full_like(xs, np.nan), us, push)
 
 
+def one_knot(step, x, u, tau, p, r, x_next, f):
+    """The forward pass's knot (:meth:`_Step.knot`) at x with the torques u, tau: its worst row."""
+    nx, nu = x.size, u.size
+    run = _Rollout(
+        np.array([x, np.zeros(nx)]), u[None].copy(), np.empty((1, 2)), u[None].copy(),
+        np.zeros((1, nu, nx)), np.array([x, x]), np.full(nu, np.inf), np.array([[p, r]]),
+        step.chain, step.link, tau.copy(),
+    )  # fmt: skip
+    worst = step.knot(run, 0, False)
+    x_next[:], f[:] = run.xs[1], run.force[0]
+    return worst
+
+
 def test_forward_pass_step_matches_the_robot(robot):
     """The forward pass's unchecked knot is Robot.step_and_force and Problem.foot_values."""
     rng = np.random.default_rng(6)
@@ -147,7 +161,7 @@ def test_forward_pass_step_matches_the_robot(robot):
         _command_kernel(x, u_ff, G, x_nom, problem.u_max, p, r, step.chain, step.link, u, tau)
         want_u = np.clip(u_ff + G @ (x - x_nom), -problem.u_max, problem.u_max)
         np.testing.assert_allclose(u, want_u, rtol=1e-14, atol=1e-12)
-        worst = step(x, u, tau, p, x_next, f)
+        worst = one_knot(step, x, u, tau, p, r, x_next, f)
         want_x, want_f = robot.step_and_force(x, u, p, r)
         np.testing.assert_allclose(x_next, want_x, rtol=1e-13, atol=1e-12)
         np.testing.assert_allclose(f, want_f, rtol=1e-13, atol=1e-9)
@@ -189,7 +203,7 @@ def test_forward_pass_projection_is_the_small_qp_on_the_exact_foot_rows(robot):
             u,
             tau,
         )
-        if step(x, u, tau, p, x_next, f) <= 0.0:
+        if one_knot(step, x, u, tau, p, robot.head, x_next, f) <= 0.0:
             continue
         u_before, push_tau = u.copy(), tau - u
         D = robot.ankle_force_control_jacobian(x[:2])
@@ -209,7 +223,7 @@ def test_forward_pass_projection_is_the_small_qp_on_the_exact_foot_rows(robot):
         np.testing.assert_allclose(u, want_u, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(tau - u, push_tau, atol=1e-9)
         assert np.all(np.abs(u) <= problem.u_max)
-        assert step(x, u, tau, p, x_next, f) <= 1e-9
+        assert one_knot(step, x, u, tau, p, robot.head, x_next, f) <= 1e-9
     assert projected > 100 and infeasible > 10, (projected, infeasible)
 
 

@@ -48,13 +48,16 @@ DdpSettings.reg_fail, when Q_uu is not positive definite or a value is not
 finite (the backward pass is restarted, as in crocoddyl) or the line search
 fails, and falls after an accepted step.
 
-Cost: the linearisation and the cost terms are batched over the knots; the
-backward recursion, which is not, runs compiled by numba (``_backward_kernel``,
-with the knot QPs of small_qp.py), and so do the forward pass's per-knot
-feedback, Euler step, ankle force, foot rows and projection (``_Step``), around
-its one Pinocchio call (ABA) a knot. ``python benchmarks/bench_trajopt.py`` at
-300 knots: backward pass 2 ms, forward pass about 3 ms (16 ms with the step in
-Python), the linearisation about 2 ms, five times that with the second
+Cost: the linearisation is batched over the knots (one robot call); the cost
+terms, the second derivatives' differences and the backward recursion run
+compiled by numba (``_cost_terms_kernel``, ``_second_order_kernel``,
+``_backward_kernel``, with the knot QPs of small_qp.py), and so do the forward
+pass's per-knot feedback, Euler step, ankle force, foot rows and projection
+(``_Step``, ``_knot_kernel``), around its one Pinocchio call (ABA) a knot. A
+knot's second derivatives are computed again only once it has moved
+(``DdpSettings.reuse``): late iterations move few knots. ``python
+benchmarks/bench_trajopt.py`` at 300 knots: backward pass 0.35 ms, forward pass
+1.4 ms, the linearisation 1.1 ms, about 4.5 times that with every knot's second
 derivatives.
 """
 
@@ -64,6 +67,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -124,10 +128,12 @@ class DdpSettings:
             run until the expected merit reduction falls below
             ``switch (1 + |merit|)``; from then on, and for the returned gains, the
             exact DDP expansion with ``V_x . f_zz``. ``inf``: exact throughout.
-        reuse: The second derivatives are computed again only once the nominal
-            has moved more than this [rad, rad/s] from where they were last
-            (they cost nx times the first); the gains returned at convergence
-            always come from ones computed at the solution.
+        reuse: A knot's second derivatives are computed again only once its
+            state has moved more than this [rad, rad/s], or its torque more than
+            this fraction of the torque box, from where they were last (they
+            cost nx times the first): the gains returned at convergence come
+            from ones computed within it of the solution, knot by knot (their
+            relative error is about 1e-3 or less at 1e-3).
         inner_tol: While a limit is violated, the multipliers are updated as soon
             as the expected merit reduction falls below ``inner_tol (1 + |merit|)``
             (the inner problem needs solving to ``tol`` only once they are met).
@@ -181,6 +187,22 @@ def lqr_guess(problem: Problem) -> np.ndarray:
     return us
 
 
+class _Rollout(NamedTuple):
+    """One forward pass's arrays, in the order :func:`_knot_kernel` takes them."""
+
+    xs: np.ndarray
+    us: np.ndarray
+    force: np.ndarray
+    u_ff: np.ndarray
+    G: np.ndarray
+    x_nom: np.ndarray
+    u_max: np.ndarray
+    push: np.ndarray
+    chain: np.ndarray
+    link: int
+    tau: np.ndarray
+
+
 class _Step:
     """The discrete step of eq. (2), the ankle force and the foot rows at one knot.
 
@@ -211,29 +233,16 @@ class _Step:
             ]
         )
 
-    def __call__(
-        self,
-        x: np.ndarray,
-        u: np.ndarray,
-        tau: np.ndarray,
-        p: float,
-        x_next: np.ndarray,
-        f: np.ndarray,
-    ) -> float:
-        """Fill x_next (nx,) and the ankle force f (2,) [N]; return the worst foot row.
+    def knot(self, rollout: _Rollout, k: int, command_next: bool) -> float:
+        """Advance knot k of a rollout: ABA at ``(x_k, tau)``, then :func:`_knot_kernel`.
 
-        Args:
-            x: (nx,) state. u: (nu,) torque [N m]. tau: (nq,) u plus the push's
-                generalised force [N m]. p: push [N].
-
-        Returns:
-            ``max(c) + margin`` of the foot rows (see :meth:`Problem.foot_values`):
-            positive when they fail at (x, u).
+        Fills ``xs[k + 1]`` and ``force[k]``; the next knot's torques go to
+        ``us[k + 1]`` and ``rollout.tau`` when ``command_next`` or when the foot
+        rows hold. Returns the worst foot row plus its margin (positive: they fail).
         """
-        nq = self.nq
-        q, v = x[:nq], x[nq:]
-        a = pin.aba(self.model, self.data, q, v, tau)
-        return _advance_kernel(x, a, p, u, self.segments, self.consts, x_next, f)
+        x, nq = rollout.xs[k], self.nq
+        a = pin.aba(self.model, self.data, x[:nq], x[nq:], rollout.tau)
+        return _knot_kernel(k, a, command_next, *rollout, self.segments, self.consts)
 
     def project(
         self,
@@ -292,8 +301,8 @@ class _Ddp:
         self.force = np.empty((N, 2))
         self.force_z = np.empty((N, 2, self.nz))
         self.second_order = False
-        self.second_at: np.ndarray | None = None
-        """The nominal xs (N+1, nx) where J2 and force_zz were last computed."""
+        self.second_at: tuple[np.ndarray, np.ndarray] | None = None
+        """Each knot's state (N, nx) and torque (N, nu) where its J2 and force_zz were computed."""
         self.J2 = np.zeros((N, nx, self.nz, self.nz))
         self.force_zz = np.zeros((N, 2, self.nz, self.nz))
         # Foot-row multipliers of the knot QPs; augmented-Lagrangian state of the box.
@@ -312,8 +321,14 @@ class _Ddp:
         self.Quu = np.zeros((N, nu, nu))
         self.Huu = np.tile(np.eye(nu), (N, 1, 1))
         self.Huu_inv = np.tile(np.eye(nu), (N, 1, 1))
-        self.box = np.vstack((np.eye(nu), -np.eye(nu)))
-        self.eye_u = np.eye(nu)
+        self.cz = np.zeros((N, 3, self.nz))
+        """The foot rows' Jacobians over (x, u) at the nominal (set by :meth:`linearise`)."""
+        # Each knot's rows over du, A du <= b: the torque box, then the foot rows;
+        # and the foot rows' state Jacobian, c_x, as the backward kernel takes them.
+        self.A = np.zeros((N, 2 * nu + 3, nu))
+        self.A[:, :nu] = np.eye(nu)
+        self.A[:, nu : 2 * nu] = -np.eye(nu)
+        self.c_x = np.zeros((N, 3, nx))
         self.working_sets = np.zeros((N, nu), dtype=np.intp)
         self.working_size = np.zeros(N, dtype=np.intp)
         self._no_J2 = np.zeros((0, nx, self.nz * self.nz))
@@ -378,85 +393,89 @@ class _Ddp:
         exactly affine in u at the rollout's state makes one small QP. After a
         knot where no torque meets them, the rest of the rollout is only clipped.
         """
-        pb, step = self.pb, self.step
-        xs = np.empty_like(self.xs)
-        us = np.empty_like(self.us)
-        force = np.empty_like(self.force)
+        pb, step, N = self.pb, self.step, self.N
+        run = _Rollout(
+            np.empty_like(self.xs),
+            np.empty_like(self.us),
+            np.empty_like(self.force),
+            self.us + alpha * self.kff,
+            self.G,
+            self.xs,
+            pb.u_max,
+            pb.push,
+            step.chain,
+            step.link,
+            np.empty(pb.robot.nq),
+        )
+        xs, us, force, tau = run.xs, run.us, run.force, run.tau
         xs[0] = pb.x0
-        u_max = pb.u_max
-        u_ff = self.us + alpha * self.kff
-        G, x_nom, Huu, Huu_inv = self.G, self.xs, self.Huu, self.Huu_inv
-        tau = np.empty(self.pb.robot.nq)
-        chain, link = step.chain, step.link
+        _command_kernel(
+            xs[0], run.u_ff[0], self.G[0], self.xs[0], pb.u_max, *pb.push[0], step.chain,
+            step.link, us[0], tau,
+        )  # fmt: skip
         project = True
-        for k, (p, r) in enumerate(self.push):
-            x, u, f = xs[k], us[k], force[k]
-            _command_kernel(x, u_ff[k], G[k], x_nom[k], u_max, p, r, chain, link, u, tau)
-            if step(x, u, tau, p, xs[k + 1], f) > 0.0 and project:
-                if step.project(x, u, tau, f, Huu[k], Huu_inv[k], u_max):
-                    step(x, u, tau, p, xs[k + 1], f)
-                else:
+        for k in range(N):
+            if step.knot(run, k, not project) > 0.0 and project:
+                if not step.project(
+                    xs[k], us[k], tau, force[k], self.Huu[k], self.Huu_inv[k], pb.u_max
+                ):
                     # No torque keeps the foot flat here: this rollout breaks the
                     # rows whatever follows, and the merit's penalty judges it.
                     project = False
+                step.knot(run, k, True)
         if not np.abs(xs).max() < _DIVERGED:
             return None
         return xs, us, force
 
-    @property
-    def second_order_fresh(self) -> bool:
-        """Whether J2 and force_zz were computed at the current nominal."""
-        return self.second_at is not None and np.array_equal(self.second_at, self.xs)
-
-    def linearise(self, second_order: bool = False, reuse: bool = False) -> None:
+    def linearise(self, second_order: bool = False) -> None:
         """Dynamics and ankle-force Jacobians along the nominal, one robot call for both.
 
         With ``second_order``, also the second derivatives (N, nx|2, nz, nz) by
-        forward differences in x of the analytic Jacobians (step ``_FD_STEP``);
-        with ``reuse`` as well, those of an earlier call are kept while the
-        nominal lies within ``DdpSettings.reuse`` of where they were computed.
+        forward differences in x of the analytic Jacobians (step ``_FD_STEP``),
+        at the knots whose state or torque has moved more than
+        ``DdpSettings.reuse`` from where they were last computed (all of them
+        the first time): every knot's are then those of a point within
+        ``reuse`` of its own.
         """
         pb, robot, nx, N = self.pb, self.pb.robot, self.nx, self.N
         self.second_order = second_order
-        xs = self.xs[:N]
-        if (
-            second_order
-            and reuse
-            and self.second_at is not None
-            and float(np.abs(self.xs - self.second_at).max()) <= self.s.reuse
-        ):
-            second_order = False  # J2 and force_zz stay; only the first derivatives
-        if second_order:
-            self.second_at = self.xs.copy()
-            # One robot call for the nominal and its nx perturbations (block j + 1 moves
-            # x_j by _FD_STEP): the dynamics and the ankle force are affine in u, so the
-            # u-u blocks vanish and the u-x blocks are the x-u ones transposed.
-            xs = np.tile(xs, (1 + nx, 1))
+        xs, us, push = self.xs[:N], self.us, pb.push
+        redo = np.arange(N)
+        if second_order and self.second_at is not None:
+            x_at, u_at = self.second_at
+            moved = np.abs(xs - x_at).max(axis=1) > self.s.reuse
+            moved |= (np.abs(us - u_at) / pb.u_max).max(axis=1) > self.s.reuse
+            redo = np.flatnonzero(moved)
+        n = redo.size if second_order else 0
+        if n:
+            # One robot call for the nominal and its nx perturbations at the knots
+            # redone (block j moves x_j by _FD_STEP): the dynamics and the ankle
+            # force are affine in u, so the u-u blocks vanish and the u-x blocks
+            # are the x-u ones transposed.
+            moved_xs = np.tile(xs[redo], (nx, 1))
             for j in range(nx):
-                xs[(j + 1) * N : (j + 2) * N, j] += _FD_STEP
-            reps = (1 + nx, 1)
-            d = robot.trajectory_derivatives(xs, np.tile(self.us, reps), np.tile(pb.push, reps))
-        else:
-            d = robot.trajectory_derivatives(xs, self.us, pb.push)
+                moved_xs[j * n : (j + 1) * n, j] += _FD_STEP
+            xs = np.concatenate((xs, moved_xs))
+            us = np.concatenate((us, np.tile(us[redo], (nx, 1))))
+            push = np.concatenate((push, np.tile(push[redo], (nx, 1))))
+        d = robot.trajectory_derivatives(xs, us, push)
         self.J[:, :, :nx] = d.fx[:N]
         self.J[:, :, nx:] = d.fu[:N]
         self.Ja[:, 1:, 1:] = self.J
         self.force[:] = d.force[:N]
         self.force_z[:, :, :nx] = d.force_x[:N]
         self.force_z[:, :, nx:] = d.force_u[:N]
-        if not second_order:
+        self.cz[:] = self.foot_jacobian()
+        self.A[:, 2 * self.nu :] = self.cz[:, :, nx:]
+        self.c_x[:] = self.cz[:, :, :nx]
+        if not n:
             return
-        for j in range(nx):
-            block = slice((j + 1) * N, (j + 2) * N)
-            self.J2[:, :, :nx, j] = (d.fx[block] - d.fx[:N]) / _FD_STEP
-            self.J2[:, :, nx:, j] = (d.fu[block] - d.fu[:N]) / _FD_STEP
-            self.force_zz[:, :, :nx, j] = (d.force_x[block] - d.force_x[:N]) / _FD_STEP
-            self.force_zz[:, :, nx:, j] = (d.force_u[block] - d.force_u[:N]) / _FD_STEP
-        for second in (self.J2, self.force_zz):
-            xx = second[:, :, :nx, :nx]
-            xx[:] = 0.5 * (xx + xx.transpose(0, 1, 3, 2))
-            second[:, :, :nx, nx:] = second[:, :, nx:, :nx].transpose(0, 1, 3, 2)
-            second[:, :, nx:, nx:] = 0.0
+        if self.second_at is None:
+            self.second_at = (self.xs[:N].copy(), self.us.copy())
+        self.second_at[0][redo] = self.xs[redo]
+        self.second_at[1][redo] = self.us[redo]
+        _second_order_kernel(redo, N, d.fx, d.fu, _FD_STEP, self.J2)
+        _second_order_kernel(redo, N, d.force_x, d.force_u, _FD_STEP, self.force_zz)
 
     def cost_terms(self) -> tuple[np.ndarray, np.ndarray]:
         """Gradients and Gauss-Newton Hessians of l plus the penalties, all knots.
@@ -467,38 +486,26 @@ class _Ddp:
         QPs' constraints; here only their excess, if any, is penalised, and with
         the second-order expansion their curvature weighted by the QPs' multipliers.
         """
-        pb, nx, N = self.pb, self.nx, self.N
-        xs, us = self.xs, self.us
+        pb, N = self.pb, self.N
+        xs = self.xs
         dx = xs - pb.x_d
-        self.La[:] = 0.0
-        l1, l2 = self.l1, self.l2
-        l1[:, :nx] = dx[:N] @ self.Q2.T
-        l1[:, nx:] = us @ self.R2.T
-        l2[:, :nx, :nx] = self.Q2
-        l2[:, nx:, nx:] = self.R2
-        # Foot rows.
-        excess = np.maximum(self.foot_rows(us, self.force), 0.0)
-        if excess.any():
-            cz = self.foot_jacobian()
-            l1 += self.mu_foot * np.einsum("ki,kiz->kz", excess, cz)
-            l2 += self.mu_foot * np.einsum("ki,kiz,kiy->kzy", (excess > 0.0) * 1.0, cz, cz)
+        excess = np.maximum(self.foot_rows(self.us, self.force), 0.0)
+        comb = np.zeros((N if self.second_order else 0, 2))
         if self.second_order:
             # c_i is affine in the ankle force: its curvature is that of the force.
             w = self.lam_foot + self.mu_foot * excess
             h, toe, heel = self.h, self.toe, self.heel
-            comb = np.stack(
-                (-h * w[:, 0] + h * w[:, 1], -toe * w[:, 0] + heel * w[:, 1] - w[:, 2]), axis=1
-            )
-            l2 += np.einsum("kf,kfzy->kzy", comb, self.force_zz)
+            comb[:, 0] = -h * w[:, 0] + h * w[:, 1]
+            comb[:, 1] = -toe * w[:, 0] + heel * w[:, 1] - w[:, 2]
         # State box on x_1..x_N: row k of the multipliers belongs to x_{k+1}.
         w_up = np.maximum(self.lam_up + self.mu_state * (xs[1:] - self.x_upper), 0.0)
         w_lo = np.maximum(self.lam_lo + self.mu_state * (self.x_lower - xs[1:]), 0.0)
         grad = w_up - w_lo
         curv = self.mu_state * ((w_up > 0.0).astype(float) + (w_lo > 0.0))
-        l1[1:, :nx] += grad[:-1]
-        idx = np.arange(nx)
-        l2[1:, idx, idx] += curv[:-1]
-        self.La[:, 0, 1:] = l1
+        _cost_terms_kernel(
+            dx, self.us, self.Q2, self.R2, excess, self.cz, self.mu_foot, comb, self.force_zz,
+            grad, curv, self.La,
+        )  # fmt: skip
         Vx = self.P2 @ dx[N] + grad[-1]
         Vxx = self.P2 + np.diag(curv[-1])
         return Vx, Vxx
@@ -519,49 +526,25 @@ class _Ddp:
         Raises:
             _NotPositiveDefiniteError: Q_uu + reg I is not positive definite or not finite.
         """
-        nx, nu = self.nx, self.nu
-        u_max = self.pb.u_max
+        nx, u_max = self.nx, self.pb.u_max
         c = self.foot_rows(self.us, self.force)
-        cz = self.foot_jacobian()
-        # Each knot's rows over du, A du <= b: the torque box, then the foot rows.
-        A = np.concatenate((np.broadcast_to(self.box, (self.N, *self.box.shape)), cz[:, :, nx:]), 1)
         b = np.concatenate((u_max - self.us, u_max + self.us, -c), axis=1)
         # Rows active at the last pass: Q_uu need only be positive definite across
         # them, so ``rho c_u'c_u`` is added there, which moves only their multipliers.
         held = (self.lam_foot > 0.0) * self.s.active_weight
-        H_add = self.reg * self.eye_u + np.einsum(
-            "kiu,ki,kiv->kuv", cz[:, :, nx:], held, cz[:, :, nx:]
-        )
         self.lam_foot[:] = 0.0
         Va = np.empty((1 + nx, 1 + nx))
         Va[0, 0] = 0.0
         Va[1:, 0] = Va[0, 1:] = Vx
         Va[1:, 1:] = Vxx
         J2 = self.J2.reshape(self.N, nx, self.nz * self.nz) if self.second_order else self._no_J2
-        code, k = _backward_kernel(
-            self.La,
-            self.Ja,
-            J2,
-            H_add,
-            np.ascontiguousarray(A),
-            b,
-            np.ascontiguousarray(cz[:, :, :nx]),
-            Va,
-            2 * nu,
-            self.working_sets,
-            self.working_size,
-            self.kff,
-            self.G,
-            self.Qu,
-            self.Quu,
-            self.lam_foot,
-        )
+        code, k, dV1, dV2 = _backward_kernel(
+            self.La, self.Ja, J2, held, self.reg, self.A, b, self.c_x, Va, 2 * self.nu,
+            self.working_sets, self.working_size, self.kff, self.G, self.Qu, self.Quu,
+            self.Huu, self.Huu_inv, self.lam_foot,
+        )  # fmt: skip
         if code:
             raise _NotPositiveDefiniteError(_BACKWARD_FAILURES[code].format(k=k))
-        self.Huu[:] = self.Quu + H_add
-        self.Huu_inv[:] = np.linalg.inv(self.Huu)
-        dV1 = float(np.einsum("ki,ki->", self.kff, self.Qu))
-        dV2 = 0.5 * float(np.einsum("ki,kij,kj->", self.kff, self.Quu, self.kff))
         if not (math.isfinite(dV1) and math.isfinite(dV2)):
             raise _NotPositiveDefiniteError("non-finite value in the backward pass")
         return dV1, dV2
@@ -701,7 +684,8 @@ def _backward_kernel(
     La: np.ndarray,
     Ja: np.ndarray,
     J2: np.ndarray,
-    H_add: np.ndarray,
+    held: np.ndarray,
+    reg: float,
     A: np.ndarray,
     b: np.ndarray,
     c_x: np.ndarray,
@@ -713,23 +697,30 @@ def _backward_kernel(
     G: np.ndarray,
     Qu: np.ndarray,
     Quu: np.ndarray,
+    Huu: np.ndarray,
+    Huu_inv: np.ndarray,
     lam_foot: np.ndarray,
-) -> tuple[int, int]:
+) -> tuple[int, int, float, float]:
     """The backward recursion of :meth:`_Ddp.backward`, knot N-1 down to 0.
 
     Per knot (see the module docstring and :class:`_Ddp`): ``Qa = La + Ja' Va Ja``
     (+ ``V_x . f_zz`` when J2 has knots), the free law ``-H^-1 Qa[u, :1+nx]`` with
-    ``H = Q_uu + H_add``, the knot QP where it breaks a row, ``Va = S' Qa S``.
+    ``H = Q_uu + reg I + sum_i held_i c_u,i' c_u,i`` (the foot rows' ``c_u``, in
+    A), the knot QP where it breaks a row, ``Va = S' Qa S``.
 
     Args:
         La: (N, 1+nz, 1+nz). Ja: (N, 1+nx, 1+nz). J2: (N, nx, nz nz), or no knots
-            for the Gauss-Newton expansion. H_add: (N, nu, nu). A, b, c_x: the
-            rows (see :func:`_constrained_law`). Va_N: (1+nx, 1+nx) terminal value.
+            for the Gauss-Newton expansion. held: (N, 3) weights of the foot rows'
+            ``c_u' c_u`` in H. reg: the regularisation. A, b, c_x: the rows (see
+            :func:`_constrained_law`). Va_N: (1+nx, 1+nx) terminal value.
         n_box: Box rows. working_sets, working_size: see :func:`_constrained_law`.
-        kff (N, nu), G (N, nu, nx), Qu (N, nu), Quu (N, nu, nu), lam_foot (N, 3): out.
+        kff (N, nu), G (N, nu, nx), Qu (N, nu), Quu (N, nu, nu), Huu and Huu_inv
+            (N, nu, nu) (H and its inverse), lam_foot (N, 3): out.
 
     Returns:
-        (code, knot): code 0 when done, else a key of ``_BACKWARD_FAILURES``.
+        (code, knot, dV1, dV2): code 0 when done, else a key of
+        ``_BACKWARD_FAILURES``; the expected change of merit ``alpha dV1 +
+        alpha^2 dV2`` (``dV1 = sum k'Q_u``, ``dV2 = sum k'Q_uu k / 2``).
     """
     N, nza = La.shape[0], La.shape[1]
     ix = Ja.shape[1]
@@ -743,6 +734,7 @@ def _backward_kernel(
     H = np.empty((nu, nu))
     H_inv = np.empty((nu, nu))
     Y = np.empty((nu, ix))
+    dV1 = dV2 = 0.0
     for k in range(N - 1, -1, -1):
         for i in range(ix):
             for j in range(nza):
@@ -765,9 +757,12 @@ def _backward_kernel(
                     Qa[1 + i, 1 + j] += acc
         for i in range(nu):
             for j in range(nu):
-                H[i, j] = Qa[ix + i, ix + j] + H_add[k, i, j]
+                acc = Qa[ix + i, ix + j] + (reg if i == j else 0.0)
+                for r in range(held.shape[1]):
+                    acc += held[k, r] * A[k, n_box + r, i] * A[k, n_box + r, j]
+                H[i, j] = acc
         if not _inv_pd(H, H_inv):
-            return 1, k
+            return 1, k, 0.0, 0.0
         for i in range(nu):
             for j in range(ix):
                 acc = 0.0
@@ -787,7 +782,7 @@ def _backward_kernel(
                 k, H, H_inv, Qa, Y, A, b, c_x, n_box, working_sets, working_size, lam_foot
             )
             if code:
-                return code, k
+                return code, k, 0.0, 0.0
         # Va = S' Qa S with S = [I; Y]: symmetric to rounding, so the recursion keeps it so.
         for i in range(nza):
             for j in range(ix):
@@ -808,11 +803,16 @@ def _backward_kernel(
                 G[k, i, j] = Y[i, 1 + j]
             for j in range(nu):
                 Quu[k, i, j] = Qa[ix + i, ix + j]
+                Huu[k, i, j] = H[i, j]
+                Huu_inv[k, i, j] = H_inv[i, j]
+            dV1 += Y[i, 0] * Qa[ix + i, 0]
+            for j in range(nu):
+                dV2 += 0.5 * Y[i, 0] * Qa[ix + i, ix + j] * Y[j, 0]
     for i in range(ix):
         for j in range(ix):
             if not math.isfinite(Va[i, j]):
-                return 4, 0
-    return 0, 0
+                return 4, 0, 0.0, 0.0
+    return 0, 0, dV1, dV2
 
 
 @numba.njit(cache=True)
@@ -869,6 +869,139 @@ def _advance_kernel(
     f[0], f[1] = fx, fz
     moment = u[0] - consts[3] * fx
     return max(moment - consts[4] * fz, consts[5] * fz - moment, consts[7] - fz) + consts[6]
+
+
+@numba.njit(cache=True)
+def _cost_terms_kernel(
+    dx: np.ndarray,
+    us: np.ndarray,
+    Q2: np.ndarray,
+    R2: np.ndarray,
+    excess: np.ndarray,
+    cz: np.ndarray,
+    mu_foot: float,
+    comb: np.ndarray,
+    force_zz: np.ndarray,
+    grad: np.ndarray,
+    curv: np.ndarray,
+    La: np.ndarray,
+) -> None:
+    """:meth:`_Ddp.cost_terms` into ``La`` (N, 1+nz, 1+nz), knot by knot.
+
+    ``l = dx'Q2 dx / 2 + u'R2 u / 2`` (``dx`` (N+1, nx) from the targets, ``us``
+    (N, nu)), the foot rows' ``excess`` (N, 3) penalised by ``mu_foot`` along
+    their Jacobians ``cz`` (N, 3, nz), their curvature (the weights ``comb``
+    (N, 2) of the force's ``force_zz`` (N, 2, nz, nz); no rows for the
+    Gauss-Newton expansion), and the state box's ``grad``, ``curv`` (N, nx)
+    (row k for x_{k+1}) on knots 1..N-1.
+    """
+    N, nu = us.shape
+    nx = dx.shape[1]
+    nz = nx + nu
+    second = comb.shape[0] > 0
+    for k in range(N):
+        L = La[k]
+        L[:, :] = 0.0
+        for i in range(nx):
+            acc = 0.0
+            for j in range(nx):
+                acc += Q2[i, j] * dx[k, j]
+                L[1 + i, 1 + j] = Q2[i, j]
+            L[1 + i, 0] = acc
+        for i in range(nu):
+            acc = 0.0
+            for j in range(nu):
+                acc += R2[i, j] * us[k, j]
+                L[1 + nx + i, 1 + nx + j] = R2[i, j]
+            L[1 + nx + i, 0] = acc
+        for r in range(3):
+            e = excess[k, r]
+            if e > 0.0:
+                for a in range(nz):
+                    L[1 + a, 0] += mu_foot * e * cz[k, r, a]
+                    for b in range(nz):
+                        L[1 + a, 1 + b] += mu_foot * cz[k, r, a] * cz[k, r, b]
+        if second:
+            for a in range(nz):
+                for b in range(nz):
+                    L[1 + a, 1 + b] += comb[k, 0] * force_zz[k, 0, a, b] + (
+                        comb[k, 1] * force_zz[k, 1, a, b]
+                    )
+        if k > 0:
+            for i in range(nx):
+                L[1 + i, 0] += grad[k - 1, i]
+                L[1 + i, 1 + i] += curv[k - 1, i]
+        for a in range(nz):
+            L[0, 1 + a] = L[1 + a, 0]
+
+
+@numba.njit(cache=True)
+def _second_order_kernel(
+    redo: np.ndarray, N: int, dx: np.ndarray, du: np.ndarray, h: float, out: np.ndarray
+) -> None:
+    """Second derivatives (.., m, nz, nz) into ``out`` at the knots ``redo`` (n,).
+
+    From forward differences of the Jacobians ``dx`` (.., m, nx) and ``du``
+    (.., m, nu): row ``k`` holds knot k's, row ``N + j n + i`` those of knot
+    ``redo[i]`` with ``x_j`` moved by ``h``. The x-x blocks are symmetrised, the
+    u-x blocks are the x-u ones transposed, the u-u blocks zero (the functions
+    are affine in u).
+    """
+    n, m, nx = redo.size, dx.shape[1], dx.shape[2]
+    nz = nx + du.shape[2]
+    for i in range(n):
+        k = redo[i]
+        for j in range(nx):
+            row = N + j * n + i
+            for c in range(m):
+                for a in range(nx):
+                    out[k, c, a, j] = (dx[row, c, a] - dx[k, c, a]) / h
+                for b in range(nx, nz):
+                    out[k, c, b, j] = (du[row, c, b - nx] - du[k, c, b - nx]) / h
+        for c in range(m):
+            for a in range(nx):
+                for b in range(a + 1, nx):
+                    mean = 0.5 * (out[k, c, a, b] + out[k, c, b, a])
+                    out[k, c, a, b] = out[k, c, b, a] = mean
+                for b in range(nx, nz):
+                    out[k, c, a, b] = out[k, c, b, a]
+            for a in range(nx, nz):
+                for b in range(nx, nz):
+                    out[k, c, a, b] = 0.0
+
+
+@numba.njit(cache=True)
+def _knot_kernel(
+    k: int,
+    a: np.ndarray,
+    command_next: bool,
+    xs: np.ndarray,
+    us: np.ndarray,
+    force: np.ndarray,
+    u_ff: np.ndarray,
+    G: np.ndarray,
+    x_nom: np.ndarray,
+    u_max: np.ndarray,
+    push: np.ndarray,
+    chain: np.ndarray,
+    link: int,
+    tau: np.ndarray,
+    segments: np.ndarray,
+    consts: np.ndarray,
+) -> float:
+    """Knot k of the forward pass after ABA (``a`` (nv,)): :func:`_advance_kernel`, then the next.
+
+    Writes ``xs[k + 1]`` and ``force[k]``; then, when the foot rows hold or
+    ``command_next``, the feedback law of knot k + 1 (:func:`_command_kernel`)
+    into ``us[k + 1]`` and ``tau``. Returns the worst foot row plus its margin.
+    """
+    worst = _advance_kernel(xs[k], a, push[k, 0], us[k], segments, consts, xs[k + 1], force[k])
+    j = k + 1
+    if (worst <= 0.0 or command_next) and j < us.shape[0]:
+        _command_kernel(
+            xs[j], u_ff[j], G[j], x_nom[j], u_max, push[j, 0], push[j, 1], chain, link, us[j], tau
+        )
+    return worst
 
 
 @numba.njit(cache=True)
@@ -1069,11 +1202,9 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
     exact = s.switch >= math.inf
     for outer in range(s.max_outer):
         converged = False
-        fresh = False
         while iterations < max_iter:
             iterations += 1
-            ddp.linearise(second_order=exact, reuse=not fresh)
-            fresh = False
+            ddp.linearise(second_order=exact)
             step = _iteration(ddp, merit, tol)
             if step is None:
                 return (
@@ -1085,9 +1216,6 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
             merit, expected = step
             scale = 1.0 + abs(merit)
             if expected <= tol * scale and exact:
-                if not ddp.second_order_fresh:
-                    fresh = True  # one more pass, with the gains of this very nominal
-                    continue
                 converged = True
                 break
             if expected <= s.inner_tol * scale:
