@@ -1,7 +1,9 @@
 """Estimator timings: one control step (predict + update, eqs. 13-20) and its parts.
 
 The paper's EKF and the controllers' default, the IMM of EKFs over push
-locations (:class:`rt_balance.push_imm.PushImm`: four modes, RK4 prediction),
+locations (:class:`rt_balance.push_imm.PushImm`: four modes, the prediction
+the model's ``"auto"`` integrator picks, the Taylor step on the paper's robot;
+and with RK4),
 each with the robot's allocation-free paths it calls (the public
 ``step_derivatives`` and the others are benchmarks/bench_robot.py's).
 
@@ -19,7 +21,9 @@ from _timing import measure, table
 import rt_balance as rb
 from rt_balance.cost import Cost, lqr
 from rt_balance.estimator import Ekf, paper_noise
-from rt_balance.push_imm import PushImm
+from rt_balance.push_imm import PushImm, PushImmSettings
+
+RK4 = PushImmSettings(integrator="rk4")
 
 
 def recorded_run(robot: rb.Robot, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -77,20 +81,36 @@ def main(runs: int = 20000) -> None:
             "  of which robot._force_fast (update)",
             measure(lambda: robot._force_fast(x, u, 42.0, robot.head, force, force_jac), runs // 4),
         ),
-        ("IMM step (4 modes, predict + update)", measure(replay(False, PushImm), runs // 4)),
         (
-            "  of which robot._predict_many_fast (4 modes, RK4)",
-            measure(
-                lambda: robot._predict_many_fast(xs, u, ps, rs, "rk4", xs_next, steps_jac),
-                runs // 4,
-            ),
+            f"IMM step (4 modes, predict + update; {PushImm(robot).integrator}, the model's)",
+            measure(replay(False, PushImm), runs // 4),
         ),
+        (
+            "IMM step with RK4 prediction",
+            measure(replay(False, lambda r: PushImm(r, RK4)), runs // 4),
+        ),
+    ]
+    for integrator in ("taylor", "rk4"):
+        rows.append(
+            (
+                f"  of which robot._predict_many_fast (4 modes, {integrator})",
+                measure(
+                    lambda i=integrator: robot._predict_many_fast(
+                        xs, u, ps, rs, i, xs_next, steps_jac
+                    ),
+                    runs // 4,
+                ),
+            )
+        )
+    rows.append(
         (
             "  of which robot._force_many_fast (4 modes)",
             measure(lambda: robot._force_many_fast(xs, u, ps, rs, forces, forces_jac), runs // 4),
-        ),
-    ]
-    print(table(rows, "us", {"EKF step (predict + update)": "<= 50 us median"}))
+        )
+    )
+    goal = "<= 50 us median"
+    imm_row = rows[4][0]
+    print(table(rows, "us", {"EKF step (predict + update)": goal, imm_row: goal}))
 
 
 if __name__ == "__main__":

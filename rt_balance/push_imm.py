@@ -28,19 +28,23 @@ Six further departures from the paper's filter, each measured in closed loop
 with the library controller (the 42 N head push from t = 0, the 50 N pulse and
 the 15/45/25 N sequence all fall under the paper's filter; see the README):
 
-* The prediction integrates the continuous dynamics by RK4 over T
-  (:meth:`Robot.predict_derivatives`, within 3e-7 rad and 3e-5 rad/s of the
-  plant along closed-loop recoveries) instead of the optimiser's semi-implicit
-  Euler step, which errs by up to 9e-3 rad and 4e-2 rad/s per step. The ankle
+* The prediction integrates the continuous dynamics over T
+  (:meth:`Robot.predict_derivatives`) instead of the optimiser's semi-implicit
+  Euler step, which errs by up to 9e-3 rad and 4e-2 rad/s per step: the ankle
   force measures the ankle angle to 2e-5 rad (444 N/rad against 0.01 N of
-  noise), so that model error alone would hide the push. The Taylor step
-  (``integrator="taylor"``: the jerk from the ABA derivatives the covariance
-  needs anyway, no further ABA call; a third of the bank's step cheaper) holds
-  the same pushes on the paper's robot (seeds 0-13: 42 N 13/14, the 50 N pulse
-  14/14, the sequence 13/14, 55 N 13/14, 60 N 12/14 with either), where it
-  errs by up to 7e-4 rad/s a step. On the three-link human it errs by up to
-  7e-3 rad/s, seven times ``S``'s velocity noise, and the library controller
-  fell at 5 N on 2 of 3 seeds (RK4: none).
+  noise), so that model error alone would hide the push. Which step is the
+  model's (``integrator="auto"``): the Taylor step (the jerk from the ABA
+  derivatives the covariance needs anyway, no further ABA call; a fifth of
+  the bank's step cheaper) where the stance's fastest mode is slow,
+  ``omega T <= 0.1`` (:meth:`Robot.fastest_mode`), RK4 (three more ABA calls;
+  within 3e-7 rad and 3e-5 rad/s of the plant along closed-loop recoveries)
+  elsewhere. On the paper's robot (``omega T`` = 0.066) the Taylor step errs
+  by up to 7e-4 rad/s a step along recoveries and the library controller
+  holds exactly the runs it holds with RK4 (134 of 160: 42, 55, 60 and -30 N
+  at the head, the 50 N pulse, the sequence, 45 and -35 N at 0.353 m; seeds
+  0-19). On the three-link human (0.21, its knee) it errs by up to 7e-3
+  rad/s, seven times ``S``'s velocity noise, and the library controller fell
+  at 5 N on 2 of 3 seeds (RK4: none).
 * ``S`` is sized to what the model may still miss (1e-4 rad, 1e-3 rad/s per
   step: a push between grid points, a plant that is not exactly the model),
   not the paper's ``0.01^2``. With the paper's ``S`` every angle random-walks
@@ -137,7 +141,7 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   0-23; the truth's ``f_z`` offset drawn from ``P0`` and walking as ``S``
   says) the time-averaged ANEES of ``(x, p, r)`` is 5.00-6.99 against 6 for a
   consistent filter and the 95 % bounds [5.08, 7.00], inside them on 22 of
-  the 24 seeds (seeds 3 and 23: 5.00 and 5.06, on the conservative side; a
+  the 24 seeds (seeds 3 and 23: 5.00 and 5.05, on the conservative side; a
   consistent filter is outside on 5 %); before the offset state 5.3-7.0, and
   7.9-9.2 without the weight (seeds 0-7).
   The threshold is a compromise measured both ways: at 2 sigma the ANEES
@@ -205,9 +209,13 @@ class PushImmSettings:
             ``"rk4"`` (within 1e-7 rad of the continuous dynamics per step;
             three ABA calls per mode beyond the derivatives), ``"taylor"``
             (from the ABA derivatives alone; 2e-5 rad and 7e-3 rad/s on the
-            three-link human, too coarse there, see the module docstring) or
+            three-link human, too coarse there, see the module docstring),
             ``"euler"`` (the optimiser's semi-implicit step of eq. (2), up to
-            9e-3 rad off).
+            9e-3 rad off) or ``"auto"``: the Taylor step where the stance's
+            fastest mode ``omega`` (:meth:`Robot.fastest_mode`) has
+            ``omega T <= taylor_below``, RK4 elsewhere.
+        taylor_below: See ``integrator`` [-] (the paper's robot: ``omega T`` =
+            0.066, Taylor; the three-link human: 0.21, RK4).
         angle_std: Process noise per step on the angles [rad].
         velocity_std: Process noise per step on the velocities [rad/s].
         push_std: Process noise per step on the push [N] (random walk).
@@ -243,7 +251,8 @@ class PushImmSettings:
     """
 
     locations: int = 4
-    integrator: str = "rk4"
+    integrator: str = "auto"
+    taylor_below: float = 0.1
     angle_std: float = 1e-4
     velocity_std: float = 1e-3
     push_std: float = 1.0
@@ -291,8 +300,12 @@ class PushImmSettings:
         for prob in (self.onset_probability, self.gate_probability):
             if not 0.0 < prob < 1.0:
                 raise ValueError("PushImmSettings: probabilities must be in (0, 1).")
-        if self.integrator not in INTEGRATORS:
-            raise ValueError(f"PushImmSettings: integrator must be one of {INTEGRATORS}.")
+        if self.integrator not in (*INTEGRATORS, "auto"):
+            raise ValueError(
+                f"PushImmSettings: integrator must be one of {(*INTEGRATORS, 'auto')}."
+            )
+        if not self.taylor_below >= 0.0:
+            raise ValueError("PushImmSettings: taylor_below must be >= 0.")
         if self.force_model_std < 0.0:
             raise ValueError("PushImmSettings: force_model_std must be >= 0.")
 
@@ -316,6 +329,11 @@ class PushImm:
         self.nq, self.nx, self.ny, self.nz = nq, nx, nx + 2, nq + 2
         self.nm = nx + 3  # a mode's state (x, b, p, r)
         self.r_max = float(robot.lengths[robot.push_link])
+        self.integrator = s.integrator
+        """The prediction's integrator, ``"auto"`` resolved (:class:`PushImmSettings`)."""
+        if s.integrator == "auto":
+            slow = robot.fastest_mode() * robot.T <= s.taylor_below
+            self.integrator = "taylor" if slow else "rk4"
         n = s.locations
         self.locations = np.array([self.r_max]) if n == 1 else np.linspace(0.0, self.r_max, n)
         nm = self.nm
@@ -459,7 +477,7 @@ class PushImm:
         ys, Ps, c, p, r = self._ys_next, self._Ps_next, self._c, self._p, self._r
         _mix_kernel(self._pi, self._mu, self._ys, self._Ps, self.r_max, c, ys, Ps, p, r)
         # Prediction (eqs. 13, 15, 16).
-        robot._predict_many_fast(ys[:, :nx], u, p, r, s.integrator, self._x_next, self._step_jac)
+        robot._predict_many_fast(ys[:, :nx], u, p, r, self.integrator, self._x_next, self._step_jac)
         # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
         _propagate_kernel(
             self._x_next,

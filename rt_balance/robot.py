@@ -1002,6 +1002,23 @@ class Robot:
 
     # --------------------------------------------------------------- equilibrium
 
+    def fastest_mode(self) -> float:
+        """The fastest mode of the stance [1/s]: the largest |eigenvalue| of ``d(v, a)/d(q, v)``.
+
+        The continuous dynamics linearised about the unpushed equilibrium
+        (:meth:`equilibrium`) with its torque held, ``a_q`` and ``a_v`` read off
+        the step's Jacobian (``v+ = v + T a``). The paper's robot: 6.6 1/s; the
+        three-link human: 20.7 1/s (its knee).
+        """
+        eq = self.equilibrium(0.0)
+        nq = self.nq
+        fx = self.step_derivatives(eq.x, eq.u).fx
+        A = np.zeros((self.nx, self.nx))
+        A[:nq, nq:] = np.eye(nq)
+        A[nq:, :nq] = fx[nq:, :nq] / self.T
+        A[nq:, nq:] = (fx[nq:, nq:] - np.eye(nq)) / self.T
+        return float(np.abs(np.linalg.eigvals(A)).max())
+
     def static_torque(self, q: np.ndarray, p: float, r: float) -> tuple[np.ndarray, np.ndarray]:
         """Torques that hold ``q`` still under the push, ``u = G(q) - J_c^T F``, and du/dq."""
         tau_p, w = self._push_terms(q, p, r)

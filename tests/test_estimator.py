@@ -492,7 +492,8 @@ def imm_nees_runs(runs, steps, seed=0):
     rest (angles and velocities drawn from ``P0``'s 3 mrad and 0.01 rad/s), no
     push, every location equally likely (``r`` a grid point drawn uniformly
     plus ``N(0, (spacing / 2)^2)``, the bank's prior, onto the link). Each step
-    its state moves by RK4 over T (the bank's prediction) plus the bank's
+    its state moves by RK4 over T (the continuous dynamics to 1e-7 rad; the
+    bank predicts with its Taylor step on this robot) plus the bank's
     process noise ``S`` (1e-4 rad, 1e-3 rad/s), the push and its location as
     random walks of ``S`` (1 N, 0.01 m a step, ``r`` kept on the link), and it
     is measured with the paper's ``T`` (0.01 rad, 0.01 N) and an offset of
@@ -539,7 +540,7 @@ def test_push_imm_nees_inside_chi_square_bounds_over_50_runs(seed):
     """The bank's time-averaged ANEES over 50 runs of its own model inside its 95% bounds.
 
     The truth is :func:`imm_nees_runs`'. Measured (seeds 0-23): 5.00-6.99,
-    inside [5.08, 7.00] on 22 of the 24 seeds (seeds 3 and 23: 5.00, 5.06),
+    inside [5.08, 7.00] on 22 of the 24 seeds (seeds 3 and 23: 5.00, 5.05),
     step by step 3.6-17.0 (seeds 0-2: 4.1-9.9); before the offset of ``f_z``
     was a state (and the truth had none) 5.3-7.0; before the likelihoods' weight by the
     push's significance (``PushImmSettings.locate_significance``, seeds 0-7)
@@ -567,16 +568,16 @@ def test_push_imm_faults_stay_finite(kind):
         assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
 
 
-@pytest.mark.parametrize("integrator", ["taylor", "euler"])
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
 def test_push_imm_with_the_other_integrators(integrator):
     """The bank runs with each integrator: a 42 N head push tracked within 2 N.
 
     From 0.5 s after the onset, under the LQR (a gentle motion, where even the
-    Euler step's error is small): measured at most 0.8 N with Taylor (as with
-    the default RK4) and 0.6 N with Euler on seeds 1-3. The closed-loop
-    recoveries, where Euler errs by up to 9e-3 rad a step and Taylor by 7e-3
-    rad/s on the three-link human, are why the default is RK4
-    (rt_balance/push_imm.py).
+    Euler step's error is small): measured at most 0.8 N with RK4 (as with
+    Taylor, the paper's robot's default) and 0.6 N with Euler on seeds 1-3.
+    The closed-loop recoveries, where Euler errs by up to 9e-3 rad a step and
+    Taylor by 7e-3 rad/s on the three-link human, are why the default is not
+    one step for every model (rt_balance/push_imm.py).
     """
     from rt_balance.push_imm import PushImm, PushImmSettings
 
@@ -585,6 +586,31 @@ def test_push_imm_with_the_other_integrators(integrator):
     err = np.abs(np.array([e.p for e in ests]) - ps)[t >= 1.0]
     assert all(np.all(np.isfinite(e.y)) for e in ests)
     assert err.max() <= 2.0, err.max()
+
+
+def test_auto_integrator_follows_the_stances_fastest_mode():
+    """Robot.fastest_mode against the eigenvalues of finite-differenced accelerations.
+
+    And "auto" takes the Taylor step on the paper's robot (omega T = 0.066)
+    and RK4 on the three-link human (0.21, its knee).
+    """
+    from rt_balance.push_imm import PushImm, PushImmSettings
+
+    three = rb.Robot.from_urdf(bundled_urdf("three_link_human"))
+    for robot, want in ((ROBOT, "taylor"), (three, "rk4")):
+        eq, nq, h = robot.equilibrium(0.0), robot.nq, 1e-6
+        A = np.zeros((robot.nx, robot.nx))
+        A[:nq, nq:] = np.eye(nq)
+        for j in range(robot.nx):
+            dx = np.zeros(robot.nx)
+            dx[j] = h
+            up, down = robot.acceleration(eq.x + dx, eq.u), robot.acceleration(eq.x - dx, eq.u)
+            A[nq:, j] = (up - down) / (2 * h)
+        omega = np.abs(np.linalg.eigvals(A)).max()
+        assert robot.fastest_mode() == pytest.approx(omega, rel=1e-6)
+        assert PushImm(robot).integrator == want
+        assert PushImm(robot, PushImmSettings(integrator="rk4")).integrator == "rk4"
+    assert ROBOT.fastest_mode() * ROBOT.T < 0.1 < three.fastest_mode() * three.T
 
 
 def test_an_unknown_integrator_is_one_clear_error():
