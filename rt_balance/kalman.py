@@ -24,6 +24,7 @@ __all__ = [
     "cho_solve",
     "cholesky",
     "innovation_covariance",
+    "joseph_step",
     "joseph_update",
     "onto_interval",
     "predict_anchored",
@@ -135,16 +136,36 @@ def joseph_update(
 ) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Eqs. (17)-(20) on the components ``idx``: ``(y+, P+, NIS, log det S)``.
 
-    ``K = P H_u' S^-1`` with ``S = H_u P H_u' + T_uu``, ``y+ = y + K e_u`` and
-    the Joseph form ``P+ = (I - K H_u) P (I - K H_u)' + K T_uu K'``, made
-    exactly symmetric. The NIS is ``e_u' S^-1 e_u``. ``y`` and ``P`` are left
-    as they are; the NIS is ``nan`` when ``S`` is not positive definite.
+    :func:`joseph_step` after :func:`innovation_covariance` and its
+    :func:`cholesky`. ``y`` and ``P`` are left as they are; the NIS is ``nan``
+    when ``S`` is not positive definite.
     """
-    ny, m = y.shape[0], idx.size
     PHt, Sn = innovation_covariance(P, H, T, idx)
     L, ok = cholesky(Sn)
     if not ok:
         return y.copy(), P.copy(), math.nan, math.nan
+    return joseph_step(y, P, H, T, e, idx, PHt, L)
+
+
+@numba.njit(cache=True)
+def joseph_step(
+    y: np.ndarray,
+    P: np.ndarray,
+    H: np.ndarray,
+    T: np.ndarray,
+    e: np.ndarray,
+    idx: np.ndarray,
+    PHt: np.ndarray,
+    L: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Eqs. (17)-(20) from ``P H_u'`` (ny, m) and the Cholesky factor ``L`` of ``S``.
+
+    ``K = P H_u' S^-1`` with ``S = H_u P H_u' + T_uu``, ``y+ = y + K e_u`` and
+    the Joseph form ``P+ = (I - K H_u) P (I - K H_u)' + K T_uu K'``, made
+    exactly symmetric. The NIS is ``e_u' S^-1 e_u``. Returns ``(y+, P+, NIS,
+    log det S)``; ``y`` and ``P`` are left as they are.
+    """
+    ny, m = y.shape[0], idx.size
     eu = np.empty((m, 1))
     for k in range(m):
         eu[k, 0] = e[idx[k]]

@@ -184,10 +184,9 @@ import numpy as np
 
 from rt_balance.estimator import Estimate, SensorScreen, chi2_quantile, step_arguments
 from rt_balance.kalman import (
-    cho_solve,
     cholesky,
     innovation_covariance,
-    joseph_update,
+    joseph_step,
     onto_interval,
     predict_anchored,
 )
@@ -687,65 +686,66 @@ def _propagate_kernel(
 
 
 @numba.njit(cache=True)
-def _nis_kernel(
+def _innovations_kernel(
     Ps: np.ndarray, H: np.ndarray, Ts: np.ndarray, e: np.ndarray, idx: np.ndarray
-) -> float:
-    """The smallest normalised innovation squared of the modes on the components ``idx``.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each mode's innovation terms on the components ``idx`` (m of them).
 
-    ``Ts`` (n, nz, nz): each mode's measurement noise.
-
-    A mode whose innovation covariance is not positive definite counts as ``inf``.
+    From the modes' ``Ps`` (n, ny, ny), ``H`` (n, nz, ny), noises ``Ts`` (n,
+    nz, nz) and innovations ``e`` (n, nz): ``P H_u'`` (n, ny, m), the Cholesky
+    factors ``L`` (n, m, m) of ``S = H_u P H_u' + T_uu``, the diagonals of
+    ``S`` (n, m) and the normalised innovations squared ``e_u' S^-1 e_u``
+    (n,), ``inf`` for a mode whose ``S`` is not positive definite.
     """
-    best = math.inf
-    eu = np.empty((idx.size, 1))
-    for j in range(Ps.shape[0]):
-        _, Sn = innovation_covariance(Ps[j], H[j], Ts[j], idx)
-        L, ok = cholesky(Sn)
+    n, ny, m = Ps.shape[0], Ps.shape[1], idx.size
+    PHt = np.empty((n, ny, m))
+    Ls = np.empty((n, m, m))
+    diag = np.empty((n, m))
+    nis = np.empty(n)
+    w = np.empty(m)
+    for j in range(n):
+        PHt[j], Sn = innovation_covariance(Ps[j], H[j], Ts[j], idx)
+        for k in range(m):
+            diag[j, k] = Sn[k, k]
+        Ls[j], ok = cholesky(Sn)
+        nis[j] = math.inf
         if ok:
-            for k in range(idx.size):
-                eu[k, 0] = e[j, idx[k]]
-            w = cho_solve(L, eu)
-            nis = 0.0
-            for k in range(idx.size):
-                nis += eu[k, 0] * w[k, 0]
-            best = min(best, nis)
-    return best
+            acc = 0.0
+            for k in range(m):  # w = L^-1 e_u, NIS = |w|^2
+                v = e[j, idx[k]]
+                for t in range(k):
+                    v -= Ls[j, k, t] * w[t]
+                w[k] = v / Ls[j, k, k]
+                acc += w[k] * w[k]
+            nis[j] = acc
+    return PHt, Ls, diag, nis
 
 
 @numba.njit(cache=True)
 def _gate_kernel(
-    c: np.ndarray,
-    Ps: np.ndarray,
-    H: np.ndarray,
-    Ts: np.ndarray,
-    e: np.ndarray,
-    idx: np.ndarray,
-    gate1: float,
-    gated: np.ndarray,
-) -> None:
-    """Mark in ``gated`` (nz,) the components ``idx`` whose mixed innovation fails the gate.
+    c: np.ndarray, diag: np.ndarray, e: np.ndarray, idx: np.ndarray, gate1: float
+) -> np.ndarray:
+    """(nz,) bool: the components ``idx`` whose mixed innovation fails the gate.
 
     Each component alone, ``e_mix_i^2 > gate1 s_mix_i`` with the mixture's
     innovation ``e_mix = sum_j c_j e_j`` and variance ``s_mix = sum_j c_j
-    (H_j P_j H_j' + T_j + (e_j - e_mix)^2)_ii`` (c: the predicted mode
-    probabilities; Ps, H, e: the modes' (n, ny, ny), (n, nz, ny), (n, nz)).
+    (S_j,ii + (e_j - e_mix)^2)`` (c: the predicted mode probabilities; ``diag``
+    (n, m) the modes' ``S`` on ``idx``, :func:`_innovations_kernel`; ``e`` (n,
+    nz) their innovations).
     """
-    n, ny = Ps.shape[0], Ps.shape[1]
-    for i in idx:
+    n = e.shape[0]
+    gated = np.zeros(e.shape[1], dtype=np.bool_)
+    for k in range(idx.size):
+        i = idx[k]
         e_mix = 0.0
         for j in range(n):
             e_mix += c[j] * e[j, i]
         s_mix = 0.0
         for j in range(n):
             d = e[j, i] - e_mix
-            quad = 0.0  # (H_j P_j H_j')_ii
-            for b in range(ny):
-                hp = 0.0
-                for a in range(ny):
-                    hp += H[j, i, a] * Ps[j, a, b]
-                quad += hp * H[j, i, b]
-            s_mix += c[j] * (quad + Ts[j, i, i] + d * d)
+            s_mix += c[j] * (diag[j, k] + d * d)
         gated[i] = e_mix * e_mix > gate1 * s_mix
+    return gated
 
 
 @numba.njit(cache=True)
@@ -756,6 +756,9 @@ def _update_kernel(
     Ts: np.ndarray,
     e: np.ndarray,
     idx: np.ndarray,
+    PHt: np.ndarray,
+    Ls: np.ndarray,
+    nis: np.ndarray,
     c: np.ndarray,
     r_max: float,
     mode_floor: float,
@@ -766,7 +769,8 @@ def _update_kernel(
 
     In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny): the Joseph form
     ``(I - K H) P (I - K H)' + K T K'`` (``T = Ts[j]`` (nz, nz), the mode's
-    measurement noise), symmetrised; ``r`` projected onto
+    measurement noise), symmetrised, from the modes' innovation terms on
+    ``idx`` (``PHt``, ``Ls``, ``nis``: :func:`_innovations_kernel`); ``r`` projected onto
     ``[0, r_max]`` along each covariance (the estimate projection of
     constrained Kalman filtering, as the EKF's). The mode probabilities ``mu``
     (n,) come from ``c`` and the innovations' likelihoods raised to the
@@ -782,12 +786,12 @@ def _update_kernel(
     for j in range(n):
         P = Ps[j]
         if idx.size:
-            y, P, nis, logdet = joseph_update(ys[j], P, H[j], Ts[j], e[j], idx)
-            if not math.isfinite(nis):
+            if not math.isfinite(nis[j]):
                 return math.nan
+            y, P, nis_j, logdet = joseph_step(ys[j], P, H[j], Ts[j], e[j], idx, PHt[j], Ls[j])
             ys[j] = y
-            loglik[j] = -0.5 * (nis + logdet)
-            nis_out += c[j] * nis
+            loglik[j] = -0.5 * (nis_j + logdet)
+            nis_out += c[j] * nis_j
         else:
             P = 0.5 * (P + P.T)
         Ps[j] = P
@@ -896,27 +900,30 @@ def _update_all_kernel(
         if usable[nz - 1]:
             e[j, nz - 1] -= ys[j, nx]  # f_z's offset
     idx = np.flatnonzero(usable)
-    best = _nis_kernel(Ps, H, Ts, e, idx) if idx.size else 0.0
-    gated_mask = np.zeros(nz, dtype=np.bool_)
-    _gate_kernel(c, Ps, H, Ts, e, idx, gate1, gated_mask)
+    PHt, Ls, diag, nis_modes = _innovations_kernel(Ps, H, Ts, e, idx)
+    best = nis_modes.min() if idx.size else 0.0
+    gated_mask = _gate_kernel(c, diag, e, idx, gate1)
     first_gated = 0
     for i in range(nz):
         first_gated += gated_mask[i]
     if best > onset or first_gated:
         for j in range(n):
             Ps[j, ip, ip] += onset_var
-        gated_mask[:] = False
-        _gate_kernel(c, Ps, H, Ts, e, idx, gate1, gated_mask)
+        PHt, Ls, diag, nis_modes = _innovations_kernel(Ps, H, Ts, e, idx)
+        gated_mask = _gate_kernel(c, diag, e, idx, gate1)
     gated = 0
     for i in range(nz):
         used[i] = usable[i] and not gated_mask[i]
         rejected[i] = rejected[i] + 1 if gated_mask[i] else 0
         gated += gated_mask[i]
+    if gated:
+        idx = np.flatnonzero(used)
+        PHt, Ls, diag, nis_modes = _innovations_kernel(Ps, H, Ts, e, idx)
     # At an onset the likelihoods rank the modes by how far their vague push
     # prior spreads (the largest df/dp wins), not by the location: they wait.
     locate_now = math.inf if best > onset or first_gated else locate**2
     nis = _update_kernel(
-        ys, Ps, H, Ts, e, np.flatnonzero(used), c, r_max, mode_floor, locate_now, mu
+        ys, Ps, H, Ts, e, idx, PHt, Ls, nis_modes, c, r_max, mode_floor, locate_now, mu
     )
     if not math.isfinite(nis):
         return _SINGULAR, nis, gated, best, first_gated
