@@ -22,6 +22,7 @@ import rt_balance as rb
 from rt_balance.cost import Cost, lqr
 from rt_balance.estimator import Ekf, paper_noise
 from rt_balance.push_imm import PushImm, PushImmSettings
+from rt_balance.robot import _bank_terms_kernel
 
 RK4 = PushImmSettings(integrator="rk4")
 
@@ -69,7 +70,6 @@ def main(runs: int = 20000) -> None:
     xs = np.tile(x, (modes, 1))
     ps, rs = np.full(modes, 42.0), np.linspace(0.0, robot.head, modes)
     xs_next, steps_jac = np.empty((modes, nx)), np.empty((modes, nx, width))
-    forces, forces_jac = np.empty((modes, 2)), np.empty((modes, 2, width))
     rows = [
         ("EKF step (predict + update)", measure(replay(False), runs)),
         ("EKF step, one component dropped", measure(replay(True), runs // 4)),
@@ -90,24 +90,29 @@ def main(runs: int = 20000) -> None:
             measure(replay(False, lambda r: PushImm(r, RK4)), runs // 4),
         ),
     ]
+    bank = robot._bank(modes)  # the IMM's: its modes split into the robot's tree of copies
+    bank.u[:] = u
+    split = (robot._chain, robot.push_link, robot._r_limit, bank.q, bank.v, bank.tau, bank.w)
+    _bank_terms_kernel(xs, bank.u, ps, rs, *split)
+    bank.derivatives()
+    rows.append(
+        (
+            "  of which ABA's derivatives on the bank (one Pinocchio call, twice a step)",
+            measure(bank.derivatives, runs // 4),
+        )
+    )
     for integrator in ("taylor", "rk4"):
         rows.append(
             (
-                f"  of which robot._predict_many_fast (4 modes, {integrator})",
+                f"  of which robot._bank_predict from them ({integrator})",
                 measure(
-                    lambda i=integrator: robot._predict_many_fast(
-                        xs, u, ps, rs, i, xs_next, steps_jac
+                    lambda i=integrator: robot._bank_predict(
+                        bank, xs, u, ps, rs, i, xs_next, steps_jac
                     ),
                     runs // 4,
                 ),
             )
         )
-    rows.append(
-        (
-            "  of which robot._force_many_fast (4 modes)",
-            measure(lambda: robot._force_many_fast(xs, u, ps, rs, forces, forces_jac), runs // 4),
-        )
-    )
     goal = "<= 50 us median"
     imm_row = rows[4][0]
     print(table(rows, "us", {"EKF step (predict + update)": goal, imm_row: goal}))

@@ -190,7 +190,7 @@ from rt_balance.kalman import (
     onto_interval,
     predict_anchored,
 )
-from rt_balance.robot import INTEGRATORS, Robot
+from rt_balance.robot import INTEGRATORS, Robot, _bank_force_kernel, _bank_terms_kernel
 
 __all__ = ["PushImm", "PushImmSettings"]
 
@@ -390,6 +390,14 @@ class PushImm:
         self._x_next, self._step_jac = np.empty((n, nx)), np.empty((n, nx, width))
         self._force, self._force_jac = np.empty((n, 2)), np.empty((n, 2, width))
         self._c = np.empty(n)
+        # The robot's scratch for n points (one Pinocchio tree of n copies of the
+        # chain), and what the kernels below pass to its compiled bank code: the
+        # points' split (_bank_terms_kernel), then the ankle force from ABA's
+        # derivatives there (_bank_force_kernel).
+        b = self._bank = robot._bank(n)
+        self._terms = (robot._chain, robot.push_link, robot._r_limit, b.u, b.q, b.v, b.tau, b.w)
+        self._forces = (robot._segments, robot._weight, b.q, b.v, b.ddq, b.a_q, b.a_v, b.minv)
+        self._forces += (b.w, b.jac_a)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -467,18 +475,24 @@ class PushImm:
     ) -> tuple[tuple[float, np.ndarray, np.ndarray, int], str | None]:
         """Mix, predict, test for an onset, gate and update every mode; check for divergence.
 
-        The robot is called once for the bank (:meth:`Robot._predict_many_fast`,
-        :meth:`Robot._force_many_fast`); the algebra runs in the compiled kernels
-        below, on (modes, ny, ny) stacks. Returns ``(nis, e, used, gated)`` and
-        the divergence found (None: none).
+        Pinocchio is called once for the bank at the mixed modes (ABA's
+        derivatives, then :meth:`Robot._bank_predict`: the step, and RK4's
+        stages) and once at the predicted ones (the ankle force); around those
+        calls the compiled kernels below split the modes into the robot's bank
+        and do the algebra, on (modes, ny, ny) stacks. Returns ``(nis, e, used,
+        gated)`` and the divergence found (None: none).
         """
-        robot, nx, s = self.robot, self.nx, self.settings
+        robot, nx, s, bank = self.robot, self.nx, self.settings, self._bank
         ys, Ps, c, p, r = self._ys_next, self._Ps_next, self._c, self._p, self._r
-        _mix_kernel(self._pi, self._mu, self._ys, self._Ps, self.r_max, c, ys, Ps, p, r)
+        terms, xs = self._terms, ys[:, :nx]
+        mixed = (self._pi, self._mu, self._ys, self._Ps, self.r_max, u, terms, c, ys, Ps, p, r)
+        if not _mix_kernel(*mixed):
+            robot._check_many(xs, u, p, r)
         # Prediction (eqs. 13, 15, 16).
-        robot._predict_many_fast(ys[:, :nx], u, p, r, self.integrator, self._x_next, self._step_jac)
+        bank.derivatives()
+        robot._bank_predict(bank, xs, u, p, r, self.integrator, self._x_next, self._step_jac)
         # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
-        _propagate_kernel(
+        if not _propagate_kernel(
             self._x_next,
             self._step_jac,
             self._F,
@@ -486,18 +500,23 @@ class PushImm:
             self.locations,
             self._anchor_var,
             self.r_max,
+            u,
+            terms,
             ys,
             Ps,
             p,
             r,
-        )
-        robot._force_many_fast(ys[:, :nx], u, p, r, self._force, self._force_jac)
+        ):
+            robot._check_many(xs, u, p, r)
+        bank.derivatives()
         e, used, mu = (
             np.empty(self.nz),
             np.empty(self.nz, dtype=bool),
             np.empty(len(self.locations)),
         )
         status, nis, gated, best, first_gated = _update_all_kernel(
+            self._forces,
+            p,
             self._force,
             self._force_jac,
             z,
@@ -606,18 +625,22 @@ def _mix_kernel(
     ys: np.ndarray,
     Ps: np.ndarray,
     r_max: float,
+    u: np.ndarray,
+    terms: tuple,
     c: np.ndarray,
     ys0: np.ndarray,
     Ps0: np.ndarray,
     p: np.ndarray,
     r: np.ndarray,
-) -> None:
-    """IMM mixing into ``c`` (n,), ``ys0`` (n, ny), ``Ps0`` (n, ny, ny).
+) -> bool:
+    """IMM mixing into ``c`` (n,), ``ys0`` (n, ny), ``Ps0`` (n, ny, ny), then the robot's bank.
 
     ``c_j = sum_i pi_ij mu_i``, ``mu_i|j = pi_ij mu_i / c_j``, ``y_0j = sum_i
     mu_i|j y_i``, ``P_0j = sum_i mu_i|j (P_i + (y_i - y_0j)(y_i - y_0j)')``.
     The mixed modes' pushes go to ``p`` (n,) [N], their locations clamped
-    onto ``[0, r_max]`` to ``r`` (n,) [m] (as np.clip: NaN stays).
+    onto ``[0, r_max]`` to ``r`` (n,) [m] (as np.clip: NaN stays), and the
+    modes with the torque ``u`` (nu,) [N m] into the robot's bank
+    (:func:`_bank_points`; False when a mode fails its checks).
     """
     n, ny = ys.shape
     for j in range(n):
@@ -639,6 +662,22 @@ def _mix_kernel(
                 for b in range(ny):
                     Ps0[j, a, b] += w * (Ps[i, a, b] + da * (ys[i, b] - ys0[j, b]))
     _push_arguments(ys0, r_max, p, r)
+    return _bank_points(ys0, u, p, r, terms)
+
+
+@numba.njit(cache=True)
+def _bank_points(ys: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray, terms: tuple) -> bool:
+    """The modes' states ``ys[:, :nx]``, the torque ``u`` and their pushes into the robot's bank.
+
+    ``terms``: the robot's chain, pushed link and location limit, then the
+    bank's torques, joint vectors and push terms (:attr:`PushImm._terms`), as
+    :func:`rt_balance.robot._bank_terms_kernel` takes them; False when a mode
+    fails its checks (a non-finite value, a push off the link).
+    """
+    chain, link, r_limit, us, q, v, tau, w = terms
+    for j in range(us.shape[0]):
+        us[j, :] = u
+    return _bank_terms_kernel(ys[:, : 2 * q.shape[1]], us, p, r, chain, link, r_limit, q, v, tau, w)
 
 
 @numba.njit(cache=True)
@@ -660,17 +699,20 @@ def _propagate_kernel(
     locations: np.ndarray,
     anchor_var: float,
     r_max: float,
+    u: np.ndarray,
+    terms: tuple,
     ys: np.ndarray,
     Ps: np.ndarray,
     p: np.ndarray,
     r: np.ndarray,
-) -> None:
+) -> bool:
     """Per mode ``y <- (x+, p, r)``, ``P <- F P F' + S`` (eq. 16), then the anchor ``r = r_j``.
 
     In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny), from the robot's
     ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2) ``[fx | fu | fp |
     fr]``, which fill ``F`` (n, ny, ny) of eq. (13). The anchored modes'
-    pushes and clamped locations go to ``p``, ``r`` (n,) as in :func:`_mix_kernel`.
+    pushes and clamped locations go to ``p``, ``r`` (n,) and the modes into the
+    robot's bank, as in :func:`_mix_kernel`.
     """
     n, nx = x_next.shape
     width, nm = jac.shape[2], F.shape[1]
@@ -683,6 +725,7 @@ def _propagate_kernel(
             ys[j, a] = x_next[j, a]
         Ps[j] = predict_anchored(F[j], Ps[j], S, ys[j], locations[j], anchor_var)
     _push_arguments(ys, r_max, p, r)
+    return _bank_points(ys, u, p, r, terms)
 
 
 @numba.njit(cache=True)
@@ -811,6 +854,8 @@ def _update_kernel(
 
 @numba.njit(cache=True)
 def _update_all_kernel(
+    forces: tuple,
+    p: np.ndarray,
     f: np.ndarray,
     force_jac: np.ndarray,
     z: np.ndarray,
@@ -837,6 +882,10 @@ def _update_all_kernel(
 ) -> tuple[int, float, int, float, int]:
     """The bank's update: eq. (14), the onset test, the gate, eqs. (17)-(20), the checks.
 
+    First the modes' ankle forces into ``f`` (n, 2) [N] and ``force_jac``
+    from the robot's bank (``forces``: :attr:`PushImm._forces`, as
+    :func:`rt_balance.robot._bank_force_kernel` takes them, with the modes'
+    pushes ``p`` (n,) [N]).
     ``H`` (n, nz, nm) takes the force rows of ``force_jac`` (n, 2, nx + nu +
     2) ``[df/dx | df/du | df/dp | df/dr]`` (its ``f_z`` row keeps the 1 on the
     offset ``b``); the innovations are ``z - (q, f + df + (0, b))`` (f (n, 2)
@@ -866,6 +915,8 @@ def _update_all_kernel(
         the components the first gate rejected (an onset when not 0 or when
         best > onset).
     """
+    segments, weight, q, v, ddq, a_q, a_v, minv, w, jac_a = forces
+    _bank_force_kernel(q, v, ddq, segments, a_q, a_v, minv, w, p, weight, jac_a, f, force_jac)
     n, nz, ny = H.shape
     nq = nz - 2
     nx, ip = 2 * nq, ny - 2  # the robot's state, then the offset of f_z; the push at ip

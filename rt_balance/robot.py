@@ -592,22 +592,9 @@ class Robot:
             bank = self._banks[n] = _Bank(self.model, n, self.nx + self.nu + 2)
         return bank
 
-    def _bank_terms(self, xs: np.ndarray, u: np.ndarray, p: np.ndarray, r: np.ndarray) -> _Bank:
-        """The bank's split states and torques at ``xs``, then ABA's derivatives at each.
-
-        Raises:
-            ValueError: As :meth:`_check_many`, for a non-finite value or a push off the link.
-        """
-        b = self._bank(xs.shape[0])
-        b.u[:] = u
-        chain, k, r_limit = self._chain, self.push_link, self._r_limit
-        if not _bank_terms_kernel(xs, b.u, p, r, chain, k, r_limit, b.q, b.v, b.tau, b.w):
-            self._check_many(xs, u, p, r)
-        b.derivatives()
-        return b
-
-    def _predict_many_fast(
+    def _bank_predict(
         self,
+        b: _Bank,
         xs: np.ndarray,
         u: np.ndarray,
         p: np.ndarray,
@@ -616,21 +603,17 @@ class Robot:
         x_next: np.ndarray,
         jac: np.ndarray,
     ) -> None:
-        """:meth:`predict_derivatives_many` into preallocated arrays, for a bank of filters.
+        """:meth:`predict_derivatives_many` from the bank ``b``'s ABA derivatives at ``xs``.
 
-        The same computation (its sums in another order, to 1 ulp), without
-        allocation: into ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2).
-        ``xs`` (n, nx), ``u`` (nu,), ``p`` and ``r`` (n,) must have their
-        shapes. One compiled call splits every state, one Pinocchio call on the
-        bank's tree (:class:`_Bank`) evaluates all the points, and one compiled
-        call steps them all (and one Pinocchio call per further RK4 stage).
-
-        Raises:
-            ValueError: As :meth:`predict_derivatives_many`, for a non-finite
-                value or a push off the link.
+        For a bank of filters, without allocation: their compiled code split
+        the points into ``b`` (:func:`_bank_terms_kernel`, which checks them)
+        and called :meth:`_Bank.derivatives`; one compiled call then steps them
+        all into ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2), with one
+        Pinocchio call per further RK4 stage. The same computation as the
+        public method (its sums in another order, to 1 ulp). ``xs`` (n, nx),
+        ``u`` (nu,), ``p`` and ``r`` (n,) must have their shapes; ``integrator``
+        is one of :data:`INTEGRATORS`, unchecked.
         """
-        _check_integrator(integrator)
-        b = self._bank_terms(xs, u, p, r)
         h = self.T
         _bank_step_kernel(
             xs, b.ddq, b.a_q, b.a_v, b.minv, b.w, h, b.jac_a, x_next, jac, integrator == "taylor"
@@ -642,32 +625,6 @@ class Robot:
             _bank_rk4_kernel(xs, b.rates, stage, *args)
             b.accelerations()
         _bank_rk4_kernel(xs, b.rates, 4, *args)
-
-    def _force_many_fast(
-        self,
-        xs: np.ndarray,
-        u: np.ndarray,
-        p: np.ndarray,
-        r: np.ndarray,
-        f: np.ndarray,
-        jac: np.ndarray,
-    ) -> None:
-        """:meth:`ankle_force_derivatives_many` into preallocated arrays, for a bank of filters.
-
-        :meth:`_force_fast` at each point: into ``f`` (n, 2) [N] and ``jac``
-        (n, 2, nx + nu + 2). ``xs`` (n, nx), ``u`` (nu,), ``p`` and ``r`` (n,)
-        must have their shapes. Compiled calls and Pinocchio's as
-        :meth:`_predict_many_fast`.
-
-        Raises:
-            ValueError: As :meth:`ankle_force_derivatives_many`, for a
-                non-finite value or a push off the link.
-        """
-        b = self._bank_terms(xs, u, p, r)
-        _bank_force_kernel(
-            b.q, b.v, b.ddq, self._segments, b.a_q, b.a_v, b.minv, b.w, p, self._weight,
-            b.jac_a, f, jac,
-        )  # fmt: skip
 
     def predict_derivatives_many(
         self,

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 import rt_balance as rb
-from rt_balance.robot import INTEGRATORS, RobotModelError, bundled_urdf
+from rt_balance.robot import (
+    INTEGRATORS,
+    RobotModelError,
+    _bank_force_kernel,
+    _bank_terms_kernel,
+    bundled_urdf,
+)
 
 # Table I of the paper, written out independently of the URDF.
 L1, L2, LC1, LC2 = 0.661, 0.653, 0.430, 0.141
@@ -370,16 +376,39 @@ def test_prediction_follows_the_continuous_dynamics(robot):
     assert taylor[nq:].max() < 0.1 * euler[nq:].max()  # 3.5e-3 against 4.6e-2 rad/s
 
 
+def bank_split(robot, xs, u, p, r):
+    """The filters' bank at xs (n, nx): the checked split, then ABA's derivatives (as PushImm)."""
+    b = robot._bank(xs.shape[0])
+    b.u[:] = u
+    args = (robot._chain, robot.push_link, robot._r_limit, b.q, b.v, b.tau, b.w)
+    if not _bank_terms_kernel(xs, b.u, p, r, *args):
+        robot._check_many(xs, u, p, r)
+    b.derivatives()
+    return b
+
+
+def bank_predict(robot, xs, u, p, r, integrator, x_next, jac):
+    """The filters' bank path of predict_derivatives_many."""
+    robot._bank_predict(bank_split(robot, xs, u, p, r), xs, u, p, r, integrator, x_next, jac)
+
+
+def bank_force(robot, xs, u, p, r, f, jac):
+    """The filters' bank path of ankle_force_derivatives_many."""
+    b = bank_split(robot, xs, u, p, r)
+    args = (b.q, b.v, b.ddq, robot._segments, b.a_q, b.a_v, b.minv, b.w, p, robot._weight)
+    _bank_force_kernel(*args, b.jac_a, f, jac)
+
+
 @pytest.mark.parametrize("name", ["two_link", "three_link_human"])
 def test_filter_fast_paths_are_the_public_methods(name):
     """The filters' allocation-free paths against the public methods.
 
-    _step_fast bitwise; the bank's _predict_many_fast (every integrator; one
-    Pinocchio call on a tree of copies, whose dense products sum the same
-    terms in another order) to 1e-12 of each row's largest entry;
-    _force_fast and _force_many_fast (the centre of mass in closed form, not
-    Pinocchio's centroidal derivatives) to 1e-12 as well (measured 1.5e-13 on
-    the three-link model). Including the errors: a
+    _step_fast bitwise; the bank's prediction (:meth:`Robot._bank_predict`,
+    every integrator; one Pinocchio call on a tree of copies, whose dense
+    products sum the same terms in another order) to 1e-12 of each row's
+    largest entry; _force_fast and the bank's force (the centre of mass in
+    closed form, not Pinocchio's centroidal derivatives) to 1e-12 as well
+    (measured 1.5e-13 on the three-link model). Including the errors: a
     non-finite value or a push off the link raises the same ValueError.
     """
     robot = rb.Robot.from_urdf(bundled_urdf(name))
@@ -404,22 +433,21 @@ def test_filter_fast_paths_are_the_public_methods(name):
     for integrator in INTEGRATORS:
         want = robot.predict_derivatives_many(xs, u, p, r, integrator)
         got = np.empty_like(want[0]), np.empty_like(want[1])
-        robot._predict_many_fast(xs, u, p, r, integrator, *got)
+        bank_predict(robot, xs, u, p, r, integrator, *got)
         assert_close_rows(got[0], want[0])
         assert_close_rows(got[1].reshape(-1, nx + nu + 2), want[1].reshape(-1, nx + nu + 2))
     want = robot.ankle_force_derivatives_many(xs, u, p, r)
     got = np.empty_like(want[0]), np.empty_like(want[1])
-    robot._force_many_fast(xs, u, p, r, *got)
+    bank_force(robot, xs, u, p, r, *got)
     assert_close_rows(got[0], want[0])
     assert_close_rows(got[1].reshape(-1, nx + nu + 2), want[1].reshape(-1, nx + nu + 2))
-    for fast in (robot._predict_many_fast, robot._force_many_fast):
+    for fast, extra in ((bank_predict, ("rk4",)), (bank_force, ())):
         bad = xs.copy()
         bad[3, 1] = math.nan
-        extra = ("rk4",) if fast == robot._predict_many_fast else ()
         with pytest.raises(ValueError, match="not finite"):
-            fast(bad, u, p, r, *extra, *got)
+            fast(robot, bad, u, p, r, *extra, *got)
         with pytest.raises(ValueError, match="off the"):
-            fast(xs, u, p, r + 5.0, *extra, *got)
+            fast(robot, xs, u, p, r + 5.0, *extra, *got)
     x, u = np.zeros(nx), np.zeros(nu)
     for fast in ((robot._step_fast, x_next, step_jac), (robot._force_fast, f, force_jac)):
         with pytest.raises(ValueError, match="not finite"):
