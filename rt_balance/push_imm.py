@@ -394,11 +394,28 @@ class PushImm:
         # chain), and what the kernels below pass to its compiled bank code: the
         # points' split (_bank_terms_kernel), then the ankle force from ABA's
         # derivatives there (_bank_force_kernel).
-        b = self._bank = robot._bank(n)
+        self._attach_bank()
+        self.reset()
+
+    def _attach_bank(self) -> None:
+        """The robot's bank for the modes, and what the kernels pass to its compiled code."""
+        robot = self.robot
+        b = self._bank = robot._bank(len(self.locations))
         self._terms = (robot._chain, robot.push_link, robot._r_limit, b.u, b.q, b.v, b.tau, b.w)
         self._forces = (robot._segments, robot._weight, b.q, b.v, b.ddq, b.a_q, b.a_v, b.minv)
         self._forces += (b.w, b.jac_a)
-        self.reset()
+
+    def __getstate__(self) -> dict:
+        """The filter without its robot's bank (views into Pinocchio's data, which a copy loses)."""
+        state = self.__dict__.copy()
+        for name in ("_bank", "_terms", "_forces"):
+            del state[name]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """A copied or unpickled filter takes its own robot's bank."""
+        self.__dict__.update(state)
+        self._attach_bank()
 
     # ------------------------------------------------------------------ state
 
@@ -738,7 +755,8 @@ def _innovations_kernel(
     nz, nz) and innovations ``e`` (n, nz): ``P H_u'`` (n, ny, m), the Cholesky
     factors ``L`` (n, m, m) of ``S = H_u P H_u' + T_uu``, the diagonals of
     ``S`` (n, m) and the normalised innovations squared ``e_u' S^-1 e_u``
-    (n,), ``inf`` for a mode whose ``S`` is not positive definite.
+    (n,), ``inf`` for a mode whose ``S`` is not positive definite (or whose
+    NIS is not finite).
     """
     n, ny, m = Ps.shape[0], Ps.shape[1], idx.size
     PHt = np.empty((n, ny, m))
@@ -760,7 +778,8 @@ def _innovations_kernel(
                     v -= Ls[j, k, t] * w[t]
                 w[k] = v / Ls[j, k, k]
                 acc += w[k] * w[k]
-            nis[j] = acc
+            if math.isfinite(acc):
+                nis[j] = acc
     return PHt, Ls, diag, nis
 
 

@@ -301,6 +301,95 @@ def test_head_push_42N_ddp_meets_sqp_optimum(head42):
     assert np.all(np.isfinite(ddp.K))
 
 
+def fresh_gains(problem, result):
+    """-G of one exact backward pass at the result, every knot's second derivatives computed there.
+
+    With the result's multipliers and penalties, as its last pass had them.
+    """
+    ddp = _Ddp(problem, DdpSettings())
+    ddp.xs[:], ddp.us[:] = result.xs, result.us
+    robot = problem.robot
+    ddp.force[:] = [
+        robot.ankle_force(result.xs[k], result.us[k], *problem.push[k]) for k in range(problem.N)
+    ]
+    m = result.multipliers
+    ddp.lam_foot[:], ddp.lam_up[:], ddp.lam_lo[:] = m["lam_foot"], m["lam_up"], m["lam_lo"]
+    ddp.mu_foot, ddp.mu_state = m["mu_foot"], m["mu_state"]
+    ddp.linearise(second_order=True)
+    ddp.backward(*ddp.cost_terms())
+    return -ddp.G
+
+
+def test_returned_gains_are_those_of_the_solution(robot, head42):
+    """K from second derivatives at the solution, knot by knot, not from ones a step stale.
+
+    The iterations reuse a knot's second derivatives while it moves less than
+    DdpSettings.reuse; the last passes compute them again. Before they did,
+    the gains of the knots just after the onset were off by up to 15 % of
+    their size (knot 4, the SQP start; 0.8 % warm-started); now by 4e-5 and
+    2.3e-4 (which foot rows count as held in H moves between passes).
+    """
+    problem, _, cold = head42
+    near = optimal_trajectory(robot, np.zeros(robot.nx), (39.5, robot.head), 300)
+    warm = optimal_trajectory(robot, np.zeros(robot.nx), (42.0, robot.head), 300, warm_start=near)
+    for result in (cold, warm):
+        assert result.feasible, result.message
+        K = fresh_gains(problem, result)
+        per_knot = np.abs(result.K - K).max(axis=(1, 2)) / np.abs(K).max(axis=(1, 2))
+        assert per_knot.max() <= 1e-3, (per_knot.argmax(), per_knot.max())
+
+
+def test_second_derivatives_are_computed_again_where_the_nominal_moved(robot, head42):
+    """Knots moved past DdpSettings.reuse get fresh second derivatives; the others keep theirs."""
+    problem, _, result = head42
+    ddp = _Ddp(problem, DdpSettings())
+    ddp.xs[:], ddp.us[:] = result.xs, result.us
+    ddp.linearise(second_order=True)
+    before = ddp.J2.copy(), ddp.force_zz.copy()
+    far, near, torque = [5, 40, 41, 200], [10, 120], [60]
+    ddp.xs[far, 2] += 3e-3
+    ddp.xs[near, 3] += 3e-4  # within reuse (1e-3)
+    ddp.us[torque, 1] += 2e-3 * problem.u_max[1]
+    ddp.linearise(second_order=True)
+    full = _Ddp(problem, DdpSettings())
+    full.xs[:], full.us[:] = ddp.xs, ddp.us
+    full.linearise(second_order=True)
+    redone = far + torque
+    kept = [k for k in range(problem.N) if k not in redone]
+    for got, want, old in ((ddp.J2, full.J2, before[0]), (ddp.force_zz, full.force_zz, before[1])):
+        np.testing.assert_array_equal(got[redone], want[redone])
+        np.testing.assert_array_equal(got[kept], old[kept])
+        assert np.abs(got[redone] - old[redone]).max() > 0.0
+    assert not ddp.second_order_fresh and full.second_order_fresh
+
+
+def test_knot_kernel_commands_the_next_knot_unless_the_rows_fail(robot):
+    """_knot_kernel: the next knot's law runs when the foot rows hold, or when told to."""
+    problem = Problem.build(robot, np.zeros(robot.nx), (0.0, 0.0), 2)
+    step = _Step(problem, 1e-6)
+    x = np.zeros(robot.nx)
+    for u0, command_next, commanded in (
+        (np.zeros(2), False, True),  # standing still: the rows hold
+        (np.array([49.0, 0.0]), False, False),  # the ankle tips the foot
+        (np.array([49.0, 0.0]), True, True),
+    ):
+        u_ff = np.array([u0, [3.0, -4.0]])
+        run = _Rollout(
+            np.array([x, np.zeros(robot.nx), np.zeros(robot.nx)]), u_ff.copy(), np.empty((2, 2)),
+            u_ff, np.zeros((2, robot.nu, robot.nx)), np.zeros((3, robot.nx)), problem.u_max,
+            np.zeros((2, 2)), step.chain, step.link, u0.copy(),  # knot 0's torque, no push
+        )  # fmt: skip
+        run.us[1] = np.nan
+        worst = step.knot(run, 0, command_next)
+        assert (worst > 0.0) == (u0[0] > 0.0)
+        np.testing.assert_allclose(run.xs[1], robot.step(x, u0), atol=1e-12)
+        if commanded:
+            np.testing.assert_array_equal(run.us[1], [3.0, -4.0])
+            np.testing.assert_array_equal(run.tau, [3.0, -4.0])
+        else:
+            assert np.all(np.isnan(run.us[1]))
+
+
 def test_clamped_controls_have_zero_feedback_rows(head42):
     problem, _, ddp = head42
     at_box = np.abs(np.abs(ddp.us) - problem.u_max) < 1e-12

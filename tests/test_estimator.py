@@ -668,6 +668,42 @@ def test_push_imm_tracks_the_paper_scenarios_within_the_briefs_bounds(name, seed
     assert ests[-1].resets == 0
 
 
+def test_push_imm_copies_and_pickles_carry_on_as_the_original():
+    """A deep copy or an unpickled bank takes its own robot's bank and steps as the original.
+
+    The filter passes views into its robot's Pinocchio data to its kernels; a
+    copy that kept copies of those views, not its own robot's, diverged.
+    """
+    import copy
+    import pickle
+
+    from rt_balance.push_imm import PushImm
+
+    rng = np.random.default_rng(4)
+    law = gain(42.0, HEAD)
+    x, u = np.zeros(ROBOT.nx), np.zeros(ROBOT.nu)
+    steps = []
+    for k in range(120):
+        p = 42.0 if k >= 10 else 0.0
+        z = np.concatenate((x[:2], ROBOT.ankle_force(x, u, p, HEAD))) + SIGMA * rng.standard_normal(
+            4
+        )
+        steps.append((u, z))
+        u = law.eq.u - law.K @ (x - law.eq.x) if p else np.zeros(ROBOT.nu)
+        x = ROBOT.step(x, u, p, HEAD)
+    imm = PushImm(ROBOT)
+    for u, z in steps[:50]:
+        imm.step(u, z)
+    copies = [copy.deepcopy(imm), pickle.loads(pickle.dumps(imm))]
+    for u, z in steps[50:]:
+        want = imm.step(u, z)
+        for other in copies:
+            got = other.step(u, z)
+            np.testing.assert_array_equal(got.y, want.y)
+            np.testing.assert_array_equal(got.P_diag, want.P_diag)
+    assert all(other.resets == imm.resets for other in copies)
+
+
 def test_push_imm_covariance_is_the_mixtures():
     """The bank's covariance: symmetric positive definite, its diagonal the estimate's."""
     from rt_balance.push_imm import PushImm

@@ -128,12 +128,12 @@ class DdpSettings:
             run until the expected merit reduction falls below
             ``switch (1 + |merit|)``; from then on, and for the returned gains, the
             exact DDP expansion with ``V_x . f_zz``. ``inf``: exact throughout.
-        reuse: A knot's second derivatives are computed again only once its
-            state has moved more than this [rad, rad/s], or its torque more than
-            this fraction of the torque box, from where they were last (they
-            cost nx times the first): the gains returned at convergence come
-            from ones computed within it of the solution, knot by knot (their
-            relative error is about 1e-3 or less at 1e-3).
+        reuse: While iterating, a knot's second derivatives are computed again
+            only once its state has moved more than this [rad, rad/s], or its
+            torque more than this fraction of the torque box, from where they
+            were last (they cost nx times the first). The gains returned at
+            convergence come from one more backward pass at the solution, with
+            those of every knot that moved at all computed again there.
         inner_tol: While a limit is violated, the multipliers are updated as soon
             as the expected merit reduction falls below ``inner_tol (1 + |merit|)``
             (the inner problem needs solving to ``tol`` only once they are met).
@@ -292,8 +292,6 @@ class _Ddp:
         self.P2 = 2.0 * problem.P
         self.toe, self.heel, self.h = problem.toe, problem.heel, robot.foot.ankle_height
         self.step = _Step(problem, settings.foot_margin)
-        self.push = [(float(p), float(r)) for p, r in problem.push]
-        """The push profile as floats, for the forward pass's loop."""
         # Trajectory and its derivatives.
         self.xs = np.empty((N + 1, nx))
         self.us = np.empty((N, nu))
@@ -335,16 +333,6 @@ class _Ddp:
         self.x_upper = problem.x_upper - settings.state_margin
         self.x_lower = problem.x_lower + settings.state_margin
         self.reg = settings.reg_min
-
-    @property
-    def l1(self) -> np.ndarray:
-        """(N, nx+nu) gradients of the running terms (a view into La)."""
-        return self.La[:, 1:, 0]
-
-    @property
-    def l2(self) -> np.ndarray:
-        """(N, nx+nu, nx+nu) Hessians of the running terms (a view into La)."""
-        return self.La[:, 1:, 1:]
 
     # ----------------------------------------------------------- constraint rows
 
@@ -427,15 +415,23 @@ class _Ddp:
             return None
         return xs, us, force
 
-    def linearise(self, second_order: bool = False) -> None:
+    @property
+    def second_order_fresh(self) -> bool:
+        """Whether every knot's J2 and force_zz were computed at its current state and torque."""
+        if self.second_at is None:
+            return False
+        x_at, u_at = self.second_at
+        return np.array_equal(x_at, self.xs[: self.N]) and np.array_equal(u_at, self.us)
+
+    def linearise(self, second_order: bool = False, reuse: float | None = None) -> None:
         """Dynamics and ankle-force Jacobians along the nominal, one robot call for both.
 
         With ``second_order``, also the second derivatives (N, nx|2, nz, nz) by
         forward differences in x of the analytic Jacobians (step ``_FD_STEP``),
-        at the knots whose state or torque has moved more than
-        ``DdpSettings.reuse`` from where they were last computed (all of them
-        the first time): every knot's are then those of a point within
-        ``reuse`` of its own.
+        at the knots whose state or torque has moved more than ``reuse``
+        (default ``DdpSettings.reuse``; 0: every knot that moved at all) from
+        where they were last computed (all of them the first time): every
+        knot's are then those of a point within ``reuse`` of its own.
         """
         pb, robot, nx, N = self.pb, self.pb.robot, self.nx, self.N
         self.second_order = second_order
@@ -443,8 +439,9 @@ class _Ddp:
         redo = np.arange(N)
         if second_order and self.second_at is not None:
             x_at, u_at = self.second_at
-            moved = np.abs(xs - x_at).max(axis=1) > self.s.reuse
-            moved |= (np.abs(us - u_at) / pb.u_max).max(axis=1) > self.s.reuse
+            tol = self.s.reuse if reuse is None else reuse
+            moved = np.abs(xs - x_at).max(axis=1) > tol
+            moved |= (np.abs(us - u_at) / pb.u_max).max(axis=1) > tol
             redo = np.flatnonzero(moved)
         n = redo.size if second_order else 0
         if n:
@@ -854,7 +851,7 @@ def _advance_kernel(
     x_next: np.ndarray,
     f: np.ndarray,
 ) -> float:
-    """:meth:`_Step.__call__` after ABA: eq. (2) into x_next, the ankle force into f.
+    """A forward-pass knot after ABA: eq. (2) into x_next, the ankle force into f.
 
     ``f = (m a_com,x - p, m a_com,z + m g)`` [N], the rate of the linear momentum
     ``m a_com`` in closed form from the accelerations ``a`` (nv,) [rad/s^2]
@@ -997,7 +994,7 @@ def _knot_kernel(
     """
     worst = _advance_kernel(xs[k], a, push[k, 0], us[k], segments, consts, xs[k + 1], force[k])
     j = k + 1
-    if (worst <= 0.0 or command_next) and j < us.shape[0]:
+    if (not worst > 0.0 or command_next) and j < us.shape[0]:
         _command_kernel(
             xs[j], u_ff[j], G[j], x_nom[j], u_max, push[j, 0], push[j, 1], chain, link, us[j], tau
         )
@@ -1202,9 +1199,10 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
     exact = s.switch >= math.inf
     for outer in range(s.max_outer):
         converged = False
+        fresh = False
         while iterations < max_iter:
             iterations += 1
-            ddp.linearise(second_order=exact)
+            ddp.linearise(second_order=exact, reuse=0.0 if fresh else None)
             step = _iteration(ddp, merit, tol)
             if step is None:
                 return (
@@ -1216,6 +1214,8 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
             merit, expected = step
             scale = 1.0 + abs(merit)
             if expected <= tol * scale and exact:
+                if not ddp.second_order_fresh:
+                    _fresh_gains(ddp)
                 converged = True
                 break
             if expected <= s.inner_tol * scale:
@@ -1223,6 +1223,9 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
                 if foot > s.foot_tol or state > s.state_tol:
                     break  # near the inner optimum but off the limits: update multipliers.
             exact = exact or expected <= s.switch * scale
+            # Near the optimum every knot that moved gets its second derivatives
+            # again: the last passes, and the gains they leave, are exact.
+            fresh = exact and expected <= s.inner_tol * scale
             if iterations == s.hopeless_after:
                 worst = max(ddp.violations())
                 if worst > s.hopeless_violation:
@@ -1274,6 +1277,24 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
         f"no convergence after {s.max_outer} multiplier updates.",
         iterations,
     )
+
+
+def _fresh_gains(ddp: _Ddp) -> None:
+    """The converged nominal's gains from every knot's second derivatives computed at it.
+
+    The last pass used those of knots within ``DdpSettings.reuse`` of their
+    point, which leaves the gains of the knots just after the onset off by up
+    to 15 % of their size; the nominal stays, and one backward pass with the
+    moved knots' second derivatives computed again gives its gains. Should that
+    pass fail, the last pass's gains and multipliers stay.
+    """
+    G, lam_foot = ddp.G.copy(), ddp.lam_foot.copy()
+    ddp.linearise(second_order=True, reuse=0.0)
+    try:
+        ddp.backward(*ddp.cost_terms())
+    except (_NotPositiveDefiniteError, np.linalg.LinAlgError) as err:
+        log.debug("DDP: the gains' backward pass failed (%s); the last pass's stay", err)
+        ddp.G[:], ddp.lam_foot[:] = G, lam_foot
 
 
 def _iteration(ddp: _Ddp, merit: float, tol: float) -> tuple[float, float] | None:
