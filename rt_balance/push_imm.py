@@ -34,8 +34,8 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   force measures the ankle angle to 2e-5 rad (444 N/rad against 0.01 N of
   noise), so that model error alone would hide the push. Which step is the
   model's (``integrator="auto"``): the Taylor step (the jerk from the ABA
-  derivatives the covariance needs anyway, no further ABA call; a fifth of
-  the bank's step cheaper) where the stance's fastest mode is slow,
+  derivatives the covariance needs anyway, no further ABA call; the bank's
+  step about 30 % cheaper) where the stance's fastest mode is slow,
   ``omega T <= 0.1`` (:meth:`Robot.fastest_mode`), RK4 (three more ABA calls;
   within 3e-7 rad and 3e-5 rad/s of the plant along closed-loop recoveries)
   elsewhere. On the paper's robot (``omega T`` = 0.066) the Taylor step errs
@@ -390,15 +390,17 @@ class PushImm:
         self._x_next, self._step_jac = np.empty((n, nx)), np.empty((n, nx, width))
         self._force, self._force_jac = np.empty((n, 2)), np.empty((n, 2, width))
         self._c = np.empty(n)
-        # The robot's scratch for n points (one Pinocchio tree of n copies of the
-        # chain), and what the kernels below pass to its compiled bank code: the
-        # points' split (_bank_terms_kernel), then the ankle force from ABA's
-        # derivatives there (_bank_force_kernel).
         self._attach_bank()
         self.reset()
 
     def _attach_bank(self) -> None:
-        """The robot's bank for the modes, and what the kernels pass to its compiled code."""
+        """The robot's bank for the modes, and what the kernels pass to its compiled code.
+
+        The bank is the robot's scratch for n points (one Pinocchio tree of n
+        copies of the chain); the kernels split the modes into it
+        (``_bank_terms_kernel``) and take the ankle force from ABA's
+        derivatives there (``_bank_force_kernel``).
+        """
         robot = self.robot
         b = self._bank = robot._bank(len(self.locations))
         self._terms = (robot._chain, robot.push_link, robot._r_limit, b.u, b.q, b.v, b.tau, b.w)

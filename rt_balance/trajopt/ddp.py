@@ -56,10 +56,9 @@ pass's per-knot feedback, Euler step, ankle force, foot rows and projection
 (``_Step``, ``_knot_kernel``), around its one Pinocchio call (ABA) a knot. A
 knot's second derivatives are computed again only once it has moved
 (``DdpSettings.reuse``), except near the optimum, so that the gains returned
-are those of the solution. ``python
-benchmarks/bench_trajopt.py`` at 300 knots: backward pass 0.35 ms, forward pass
-1.4 ms, the linearisation 1.1 ms, about 4.5 times that with every knot's second
-derivatives.
+are those of the solution. ``python benchmarks/bench_trajopt.py`` at 300
+knots: backward pass 0.35 ms, forward pass 1.4 ms, the linearisation 1.1 ms,
+about 4.5 times that with every knot's second derivatives.
 """
 
 from __future__ import annotations
