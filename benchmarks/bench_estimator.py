@@ -3,8 +3,7 @@
 The paper's EKF and the controllers' default, the IMM of EKFs over push
 locations (:class:`rt_balance.push_imm.PushImm`: four modes, the prediction
 the model's ``"auto"`` integrator picks, the Taylor step on the paper's robot;
-and with RK4),
-each with the robot's allocation-free paths it calls (the public
+and with RK4), each with the robot's allocation-free paths it calls (the public
 ``step_derivatives`` and the others are benchmarks/bench_robot.py's).
 
 Measurements come from a closed-loop run (the true robot under an LQR on the true

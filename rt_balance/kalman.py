@@ -21,7 +21,6 @@ import numba
 import numpy as np
 
 __all__ = [
-    "cho_solve",
     "cholesky",
     "innovation_covariance",
     "joseph_step",
@@ -52,18 +51,20 @@ def predict_anchored(
             FP[a, b] = acc
     Pn = np.empty((ny, ny))
     for a in range(ny):
-        for b in range(ny):
-            acc = 0.0
+        for b in range(a, ny):  # symmetric: the upper triangle, mirrored
+            acc = S[a, b]
             for t in range(ny):
                 acc += FP[a, t] * F[b, t]
-            Pn[a, b] = acc + S[a, b]
+            Pn[a, b] = acc
+            Pn[b, a] = acc
     s = Pn[last, last] + var
     gain = (target - y[last]) / s
     pr = Pn[last, :].copy()
     for a in range(ny):
         y[a] += pr[a] * gain
-        for b in range(ny):
+        for b in range(a, ny):
             Pn[a, b] -= pr[a] * pr[b] / s
+            Pn[b, a] = Pn[a, b]
     return Pn
 
 
@@ -112,25 +113,6 @@ def cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
 
 
 @numba.njit(cache=True)
-def cho_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``A^-1 B`` (m, c) from the Cholesky factor ``L`` of ``A`` (m, m)."""
-    m, n = B.shape
-    W = B.copy()
-    for col in range(n):
-        for k in range(m):
-            acc = W[k, col]
-            for t in range(k):
-                acc -= L[k, t] * W[t, col]
-            W[k, col] = acc / L[k, k]
-        for k in range(m - 1, -1, -1):
-            acc = W[k, col]
-            for t in range(k + 1, m):
-                acc -= L[t, k] * W[t, col]
-            W[k, col] = acc / L[k, k]
-    return W
-
-
-@numba.njit(cache=True)
 def joseph_update(
     y: np.ndarray, P: np.ndarray, H: np.ndarray, T: np.ndarray, e: np.ndarray, idx: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -164,56 +146,61 @@ def joseph_step(
     the Joseph form ``P+ = (I - K H_u) P (I - K H_u)' + K T_uu K'``, made
     exactly symmetric. The NIS is ``e_u' S^-1 e_u``. Returns ``(y+, P+, NIS,
     log det S)``; ``y`` and ``P`` are left as they are.
+
+    The products are grouped for the small sizes: ``A P = P - K (P H_u')'``
+    (``H_u P`` is ``(P H_u')'``), then ``P+ = A P + (K T_uu - A P H_u') K'`` on
+    the upper triangle, mirrored. (With the optimal ``K`` the bracket vanishes
+    in exact arithmetic; computed, it is the Joseph form's correction of the
+    rounding that keeps ``P+`` positive definite.)
     """
     ny, m = y.shape[0], idx.size
-    eu = np.empty((m, 1))
-    for k in range(m):
-        eu[k, 0] = e[idx[k]]
-    w = cho_solve(L, eu)
-    Kt = cho_solve(L, PHt.T.copy())  # K' (m, ny)
+    Kt = np.empty((m, ny + 1))  # S^-1 [P H_u' | e_u]': K' and S^-1 e_u
+    for col in range(ny + 1):
+        for k in range(m):
+            acc = PHt[col, k] if col < ny else e[idx[k]]
+            for t in range(k):
+                acc -= L[k, t] * Kt[t, col]
+            Kt[k, col] = acc / L[k, k]
+        for k in range(m - 1, -1, -1):
+            acc = Kt[k, col]
+            for t in range(k + 1, m):
+                acc -= L[t, k] * Kt[t, col]
+            Kt[k, col] = acc / L[k, k]
     nis, logdet = 0.0, 0.0
     for k in range(m):
-        nis += eu[k, 0] * w[k, 0]
+        nis += e[idx[k]] * Kt[k, ny]
         logdet += math.log(L[k, k])
     y_new = np.empty(ny)
     for a in range(ny):
-        acc = 0.0
+        acc = y[a]
         for k in range(m):
-            acc += PHt[a, k] * w[k, 0]
-        y_new[a] = y[a] + acc
-    A = np.empty((ny, ny))  # I - K H_u
+            acc += PHt[a, k] * Kt[k, ny]
+        y_new[a] = acc
+    AP = np.empty((ny, ny))  # (I - K H_u) P
     for a in range(ny):
         for b in range(ny):
-            acc = 0.0
+            acc = P[a, b]
             for k in range(m):
-                acc += Kt[k, a] * H[idx[k], b]
-            A[a, b] = (1.0 if a == b else 0.0) - acc
-    AP = np.empty((ny, ny))
-    for a in range(ny):
-        for b in range(ny):
-            acc = 0.0
-            for t in range(ny):
-                acc += A[a, t] * P[t, b]
+                acc -= Kt[k, a] * PHt[b, k]
             AP[a, b] = acc
-    KT = np.empty((ny, m))  # K T_uu
+    M = np.empty((ny, m))  # K T_uu - A P H_u'
     for a in range(ny):
         for k in range(m):
             acc = 0.0
             for t in range(m):
                 acc += Kt[t, a] * T[idx[t], idx[k]]
-            KT[a, k] = acc
+            row = idx[k]
+            for t in range(ny):
+                acc -= AP[a, t] * H[row, t]
+            M[a, k] = acc
     Pn = np.empty((ny, ny))
     for a in range(ny):
-        for b in range(ny):
-            acc, noise = 0.0, 0.0
-            for t in range(ny):
-                acc += AP[a, t] * A[b, t]
+        for b in range(a, ny):
+            acc = AP[a, b]
             for k in range(m):
-                noise += KT[a, k] * Kt[k, b]
-            Pn[a, b] = acc + noise
-    for a in range(ny):
-        for b in range(a):
-            Pn[a, b] = Pn[b, a] = 0.5 * (Pn[a, b] + Pn[b, a])
+                acc += M[a, k] * Kt[k, b]
+            Pn[a, b] = acc
+            Pn[b, a] = acc
     return y_new, Pn, nis, 2.0 * logdet
 
 

@@ -190,7 +190,13 @@ from rt_balance.kalman import (
     onto_interval,
     predict_anchored,
 )
-from rt_balance.robot import INTEGRATORS, Robot, _bank_force_kernel, _bank_terms_kernel
+from rt_balance.robot import (
+    INTEGRATORS,
+    Robot,
+    _bank_force_kernel,
+    _bank_step_kernel,
+    _bank_terms_kernel,
+)
 
 __all__ = ["PushImm", "PushImmSettings"]
 
@@ -406,11 +412,12 @@ class PushImm:
         self._terms = (robot._chain, robot.push_link, robot._r_limit, b.u, b.q, b.v, b.tau, b.w)
         self._forces = (robot._segments, robot._weight, b.q, b.v, b.ddq, b.a_q, b.a_v, b.minv)
         self._forces += (b.w, b.jac_a)
+        self._steps = (b.ddq, b.a_q, b.a_v, b.minv, b.w, robot.T, b.jac_a)
 
     def __getstate__(self) -> dict:
         """The filter without its robot's bank (views into Pinocchio's data, which a copy loses)."""
         state = self.__dict__.copy()
-        for name in ("_bank", "_terms", "_forces"):
+        for name in ("_bank", "_terms", "_forces", "_steps"):
             del state[name]
         return state
 
@@ -483,35 +490,42 @@ class PushImm:
         reinit = reason is not None
         if reinit:
             self._reinitialise(z, usable, reason or "")
-            result = (0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0)
-        nis, e, used, gated = result
+            result = (0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0, None)
+        nis, e, used, gated, mixture = result
         dropped = self.nz - int(np.count_nonzero(usable))
-        self._estimate = self._output(nis, e, used, dropped, gated, reinit)
+        self._estimate = self._output(nis, e, used, dropped, gated, reinit, mixture)
         return self._estimate
 
-    def _filter(
-        self, u: np.ndarray, z: np.ndarray, usable: np.ndarray
-    ) -> tuple[tuple[float, np.ndarray, np.ndarray, int], str | None]:
+    def _filter(self, u: np.ndarray, z: np.ndarray, usable: np.ndarray) -> tuple[tuple, str | None]:
         """Mix, predict, test for an onset, gate and update every mode; check for divergence.
 
         Pinocchio is called once for the bank at the mixed modes (ABA's
-        derivatives, then :meth:`Robot._bank_predict`: the step, and RK4's
-        stages) and once at the predicted ones (the ankle force); around those
+        derivatives, for the step; RK4 calls it again for its further stages)
+        and once at the predicted ones (for the ankle force); around those
         calls the compiled kernels below split the modes into the robot's bank
-        and do the algebra, on (modes, ny, ny) stacks. Returns ``(nis, e, used,
-        gated)`` and the divergence found (None: none).
+        and do the algebra, on (modes, ny, ny) stacks. Returns ``(nis, e,
+        used, gated, mixture)`` (the mixture's ``y``, variances and offset of
+        ``f_z``, as :func:`_combine_kernel` makes them) and the divergence
+        found (None: none).
         """
-        robot, nx, s, bank = self.robot, self.nx, self.settings, self._bank
+        robot, nx, ny, s, bank = self.robot, self.nx, self.ny, self.settings, self._bank
         ys, Ps, c, p, r = self._ys_next, self._Ps_next, self._c, self._p, self._r
         terms, xs = self._terms, ys[:, :nx]
         mixed = (self._pi, self._mu, self._ys, self._Ps, self.r_max, u, terms, c, ys, Ps, p, r)
         if not _mix_kernel(*mixed):
             robot._check_many(xs, u, p, r)
-        # Prediction (eqs. 13, 15, 16).
+        # Prediction (eqs. 13, 15, 16): one step from ABA's derivatives at the
+        # mixed modes (RK4's further stages need Pinocchio between them, the
+        # others are compiled in the propagation), the anchor r = r_j (a scalar
+        # update per mode), then eq. (14) at the result.
         bank.derivatives()
-        robot._bank_predict(bank, xs, u, p, r, self.integrator, self._x_next, self._step_jac)
-        # The anchor r = r_j (a scalar update per mode), then eq. (14) at the result.
+        rk4 = self.integrator == "rk4"
+        if rk4:
+            robot._bank_predict(bank, xs, u, p, r, "rk4", self._x_next, self._step_jac)
         if not _propagate_kernel(
+            self._steps,
+            self.integrator == "taylor",
+            not rk4,
             self._x_next,
             self._step_jac,
             self._F,
@@ -528,12 +542,8 @@ class PushImm:
         ):
             robot._check_many(xs, u, p, r)
         bank.derivatives()
-        e, used, mu = (
-            np.empty(self.nz),
-            np.empty(self.nz, dtype=bool),
-            np.empty(len(self.locations)),
-        )
-        status, nis, gated, best, first_gated = _update_all_kernel(
+        e, used, y, var = np.empty(self.nz), np.empty(self.nz, bool), np.empty(ny), np.empty(ny)
+        status, nis, gated, best, first_gated, bias = _update_all_kernel(
             self._forces,
             p,
             self._force,
@@ -556,9 +566,11 @@ class PushImm:
             Ps,
             self._rejected,
             self._q_good,
-            mu,
+            self._mu,
             e,
             used,
+            y,
+            var,
         )
         if best > self._onset or first_gated:
             # An onset: the push jumped, and the kernel opened its variance in
@@ -570,7 +582,6 @@ class PushImm:
         self.outliers += gated
         if status == _SINGULAR:
             raise np.linalg.LinAlgError("an innovation covariance is not positive definite")
-        self._mu = mu
         self._ys, self._ys_next = ys, self._ys
         self._Ps, self._Ps_next = Ps, self._Ps
         reason = None
@@ -578,7 +589,7 @@ class PushImm:
             reason = "a measurement component was rejected on consecutive steps"
         elif status == _DIVERGED:
             reason = "the estimate or its covariance diverged"
-        return (nis, e, used, gated), reason
+        return (nis, e, used, gated, (y, var, bias)), reason
 
     def _reinitialise(self, z: np.ndarray, usable: np.ndarray, reason: str) -> None:
         """Every mode back to the latest good angles, zero velocity and push, ``P0``."""
@@ -596,15 +607,27 @@ class PushImm:
         logger.warning("push IMM re-initialised: %s.", reason)
 
     def _output(
-        self, nis: float, e: np.ndarray, used: np.ndarray, dropped: int, gated: int, reinit: bool
+        self,
+        nis: float,
+        e: np.ndarray,
+        used: np.ndarray,
+        dropped: int,
+        gated: int,
+        reinit: bool,
+        mixture: tuple[np.ndarray, np.ndarray, tuple[float, float]] | None = None,
     ) -> Estimate:
         """The :class:`Estimate` of the mixture; ``e`` (nz,) finite and ``used`` (nz,) fresh.
 
         Its ``y`` and variances are ``(x, p, r)``'s; the offset of ``f_z`` is its
         ``force_bias`` (and :attr:`force_bias`, with its standard deviation).
+        ``mixture``: those three (:func:`_combine_kernel`), if the update made
+        them already.
         """
-        y, var = np.empty(self.ny), np.empty(self.ny)
-        self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
+        if mixture is None:
+            y, var = np.empty(self.ny), np.empty(self.ny)
+            self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
+        else:
+            y, var, self._bias = mixture
         nx = self.nx
         return Estimate(  # positional, in the order of the fields
             y[:nx].copy(),
@@ -678,8 +701,11 @@ def _mix_kernel(
             w = pi[i, j] * mu[i] / c[j]
             for a in range(ny):
                 da = ys[i, a] - ys0[j, a]
-                for b in range(ny):
+                for b in range(a, ny):  # symmetric: the upper triangle, mirrored below
                     Ps0[j, a, b] += w * (Ps[i, a, b] + da * (ys[i, b] - ys0[j, b]))
+        for a in range(ny):
+            for b in range(a):
+                Ps0[j, a, b] = Ps0[j, b, a]
     _push_arguments(ys0, r_max, p, r)
     return _bank_points(ys0, u, p, r, terms)
 
@@ -711,6 +737,9 @@ def _push_arguments(ys: np.ndarray, r_max: float, p: np.ndarray, r: np.ndarray) 
 
 @numba.njit(cache=True)
 def _propagate_kernel(
+    steps: tuple,
+    taylor: bool,
+    step: bool,
     x_next: np.ndarray,
     jac: np.ndarray,
     F: np.ndarray,
@@ -729,10 +758,17 @@ def _propagate_kernel(
 
     In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny), from the robot's
     ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2) ``[fx | fu | fp |
-    fr]``, which fill ``F`` (n, ny, ny) of eq. (13). The anchored modes'
-    pushes and clamped locations go to ``p``, ``r`` (n,) and the modes into the
-    robot's bank, as in :func:`_mix_kernel`.
+    fr]``, which fill ``F`` (n, ny, ny) of eq. (13). With ``step`` they are
+    first made here from the bank's ABA derivatives at the modes (``steps``:
+    :attr:`PushImm._steps`, as :func:`rt_balance.robot._bank_step_kernel`
+    takes them; the Taylor step or Euler's); without, they are RK4's, made
+    before. The anchored modes' pushes and clamped locations go to ``p``,
+    ``r`` (n,) and the modes into the robot's bank, as in :func:`_mix_kernel`.
     """
+    if step:
+        ddq, a_q, a_v, minv, w, h, jac_a = steps
+        xs = ys[:, : x_next.shape[1]]
+        _bank_step_kernel(xs, ddq, a_q, a_v, minv, w, h, jac_a, x_next, jac, taylor)
     n, nx = x_next.shape
     width, nm = jac.shape[2], F.shape[1]
     for j in range(n):
@@ -900,7 +936,9 @@ def _update_all_kernel(
     mu: np.ndarray,
     e_mix: np.ndarray,
     used: np.ndarray,
-) -> tuple[int, float, int, float, int]:
+    y: np.ndarray,
+    var: np.ndarray,
+) -> tuple[int, float, int, float, int, tuple[float, float]]:
     """The bank's update: eq. (14), the onset test, the gate, eqs. (17)-(20), the checks.
 
     First the modes' ankle forces into ``f`` (n, 2) [N] and ``force_jac``
@@ -928,13 +966,16 @@ def _update_all_kernel(
     the divergence bounds of each mode's y from below and above, of its
     variances from above.
 
+    Last, the mixture into ``y`` and ``var`` (ny,) (:func:`_combine_kernel`).
+
     Returns:
-        ``(status, nis, gated, best, first_gated)``: status 0, ``_SINGULAR``
+        ``(status, nis, gated, best, first_gated, bias)``: status 0, ``_SINGULAR``
         (no update made), ``_REJECTED`` (a component rejected
         ``reinit_after`` consecutive steps) or ``_DIVERGED``; the mixed NIS;
         the components gated; the best mode's NIS (0 with no component) and
         the components the first gate rejected (an onset when not 0 or when
-        best > onset).
+        best > onset); the offset of ``f_z``'s mean and standard deviation in
+        the mixture (NaN unless status is 0).
     """
     segments, weight, q, v, ddq, a_q, a_v, minv, w, jac_a = forces
     _bank_force_kernel(q, v, ddq, segments, a_q, a_v, minv, w, p, weight, jac_a, f, force_jac)
@@ -960,10 +1001,17 @@ def _update_all_kernel(
                     for k in range(nq):
                         acc += curvature[row, a, k] * Ps[j, k, b]
                     CP[row, a, b] = acc
-            df[row] = 0.5 * np.trace(CP[row])
+                acc = 0.0
+            for a in range(nq):
+                acc += CP[row, a, a]
+            df[row] = 0.5 * acc
         for row in range(2):
             for col in range(2):
-                Ts[j, nq + row, nq + col] += 0.5 * np.sum(CP[row] * CP[col].T)
+                acc = 0.0
+                for a in range(nq):
+                    for b in range(nq):
+                        acc += CP[row, a, b] * CP[col, b, a]
+                Ts[j, nq + row, nq + col] += 0.5 * acc
         for i in range(nz):
             if usable[i]:
                 e[j, i] = z[i] - (ys[j, i] if i < nq else f[j, i - nq] + df[i - nq])
@@ -997,8 +1045,9 @@ def _update_all_kernel(
     nis = _update_kernel(
         ys, Ps, H, Ts, e, idx, PHt, Ls, nis_modes, c, r_max, mode_floor, locate_now, mu
     )
+    none = (math.nan, math.nan)
     if not math.isfinite(nis):
-        return _SINGULAR, nis, gated, best, first_gated
+        return _SINGULAR, nis, gated, best, first_gated, none
     for i in range(nz):
         acc = 0.0
         for j in range(n):
@@ -1007,12 +1056,13 @@ def _update_all_kernel(
     if used[:nq].all():
         q_good[:] = z[:nq]
     if rejected.max() >= reinit_after:
-        return _REJECTED, nis, gated, best, first_gated
+        return _REJECTED, nis, gated, best, first_gated, none
     for j in range(n):
         for a in range(ny):
             if not (limits[0, a] <= ys[j, a] <= limits[1, a] and 0.0 < Ps[j, a, a] < limits[2, a]):
-                return _DIVERGED, nis, gated, best, first_gated
-    return 0, nis, gated, best, first_gated
+                return _DIVERGED, nis, gated, best, first_gated, none
+    bias = _combine_kernel(mu, ys, Ps, nx, y, var)
+    return 0, nis, gated, best, first_gated, bias
 
 
 @numba.njit(cache=True)
