@@ -595,21 +595,24 @@ class SensorScreen:
     """
 
     def __init__(self, nz: int, stuck_after: int) -> None:
-        self.nz, self.stuck_after = nz, stuck_after
+        self.nz = nz
+        self.state = (stuck_after, np.zeros(nz, dtype=int), np.zeros(1, dtype=bool), np.empty(nz))
+        """What :func:`_screen_kernel` takes besides ``z`` and ``usable``, written
+        in place (compiled callers pass it on): ``stuck_after``, the repeats
+        (nz,), whether any is counting (1,), the last values (nz,)."""
         self.reset()
 
     def reset(self) -> None:
         """Forget the values seen so far."""
-        self._repeats = np.zeros(self.nz, dtype=int)
-        self._repeating = False
-        self._z_last = np.full(self.nz, np.nan)
+        _, repeats, repeating, z_last = self.state
+        repeats[:] = 0
+        repeating[:] = False
+        z_last[:] = np.nan
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
         """(nz,) bool, the usable components of ``z`` (nz,); tracks the repeats."""
         usable = np.empty(self.nz, dtype=bool)
-        self._repeating = _screen_kernel(
-            z, self.stuck_after, self._repeats, self._repeating, self._z_last, usable
-        )
+        _screen_kernel(z, *self.state, usable)
         return usable
 
 
@@ -667,15 +670,15 @@ def _screen_kernel(
     z: np.ndarray,
     stuck_after: int,
     repeats: np.ndarray,
-    repeating: bool,
+    repeating: np.ndarray,
     z_last: np.ndarray,
     usable: np.ndarray,
-) -> bool:
+) -> int:
     """:class:`SensorScreen`'s test of ``z`` (nz,) into ``usable`` (nz,) bool.
 
-    Tracks in place the consecutive ``repeats`` (nz,) int of each component
-    and the last values ``z_last`` (nz,); ``repeating``: some count is not
-    zero (returned updated).
+    Tracks in place the consecutive ``repeats`` (nz,) int of each component,
+    the last values ``z_last`` (nz,) and ``repeating`` (1,) bool: some count
+    is not zero. Returns the number of components dropped.
     """
     nz = z.shape[0]
     same = False
@@ -683,14 +686,18 @@ def _screen_kernel(
         usable[i] = abs(z[i]) < _ABSURD
         same = same or z[i] == z_last[i]
     if stuck_after:
-        if repeating or same:
-            repeating = False
+        if repeating[0] or same:
+            counting = False
             for i in range(nz):
                 repeats[i] = repeats[i] + 1 if z[i] == z_last[i] else 0
-                repeating = repeating or repeats[i] != 0
+                counting = counting or repeats[i] != 0
                 usable[i] = usable[i] and repeats[i] < stuck_after - 1
+            repeating[0] = counting
         z_last[:] = z
-    return repeating
+    dropped = 0
+    for i in range(nz):
+        dropped += not usable[i]
+    return dropped
 
 
 @numba.njit(cache=True)

@@ -182,7 +182,13 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from rt_balance.estimator import Estimate, SensorScreen, chi2_quantile, step_arguments
+from rt_balance.estimator import (
+    Estimate,
+    SensorScreen,
+    _screen_kernel,
+    chi2_quantile,
+    step_arguments,
+)
 from rt_balance.kalman import (
     cholesky,
     innovation_covariance,
@@ -386,12 +392,16 @@ class PushImm:
                 1e4 * np.diag(self.P0),
             )
         )
-        # Per step, written in place: the mixed modes (swapped with the modes at
-        # the end of a step), the pushes and clamped locations the robot is
-        # called at, its outputs (x+ and [fx | fu | fp | fr]; the ankle force and
-        # its Jacobian), the mixing's predicted mode probabilities c.
+        # The modes and their probabilities, and per step, all written in place:
+        # the modes before the mixing, the pushes and clamped locations the
+        # robot is called at, its outputs (x+ and [fx | fu | fp | fr]; the ankle
+        # force and its Jacobian), the mixing's predicted mode probabilities c.
         width = nx + robot.nu + 2
-        self._ys_next, self._Ps_next = np.empty((n, nm)), np.empty((n, nm, nm))
+        self._ys, self._Ps, self._mu = np.empty((n, nm)), np.empty((n, nm, nm)), np.empty(n)
+        self._rejected, self._q_good = np.zeros(self.nz, dtype=int), np.zeros(nq)
+        self._screen = SensorScreen(self.nz, s.stuck_after)
+        self._usable = np.empty(self.nz, dtype=bool)  # the screen's verdict on this step's z
+        self._ys_prev, self._Ps_prev = np.empty((n, nm)), np.empty((n, nm, nm))
         self._p, self._r = np.empty(n), np.empty(n)
         self._x_next, self._step_jac = np.empty((n, nx)), np.empty((n, nx, width))
         self._force, self._force_jac = np.empty((n, 2)), np.empty((n, 2, width))
@@ -413,11 +423,26 @@ class PushImm:
         self._forces = (robot._segments, robot._weight, b.q, b.v, b.ddq, b.a_q, b.a_v, b.minv)
         self._forces += (b.w, b.jac_a)
         self._steps = (b.ddq, b.a_q, b.a_v, b.minv, b.w, robot.T, b.jac_a)
+        # The kernels' arguments but the step's own (a 100 Hz loop pays for
+        # every attribute looked up).
+        s, ys, Ps, p, r, c = self.settings, self._ys, self._Ps, self._p, self._r, self._c
+        self._mix_args = (self._screen.state, self._usable, self._pi, self.r_max, self._terms)
+        self._mix_args += (self._ys_prev, self._Ps_prev, c, p, r, self._mu, ys, Ps)
+        self._propagate_args = (self._steps, self.integrator == "taylor", self.integrator != "rk4")
+        self._propagate_args += (self._x_next, self._step_jac, self._F, self.S, self.locations)
+        self._propagate_args += (self._anchor_var, self.r_max, self._terms, ys, Ps, p, r)
+        self._update_args = (self._forces, p, self._force, self._force_jac, self._Hs, self.T)
+        self._update_args += (self._curvature, c, self._gate1, self._onset, self._onset_var)
+        self._update_args += (self.r_max, s.mode_floor, s.locate_significance, s.reinit_after)
+        self._update_args += (self._limits, ys, Ps, self._rejected, self._q_good, self._mu)
+        self._update_args += (self._usable,)
 
     def __getstate__(self) -> dict:
         """The filter without its robot's bank (views into Pinocchio's data, which a copy loses)."""
         state = self.__dict__.copy()
         for name in ("_bank", "_terms", "_forces", "_steps"):
+            del state[name]
+        for name in ("_mix_args", "_propagate_args", "_update_args"):
             del state[name]
         return state
 
@@ -430,18 +455,21 @@ class PushImm:
 
     def reset(self) -> None:
         """Start again upright at rest, no push, every location equally likely."""
-        n, nm = len(self.locations), self.nm
-        self._ys = np.zeros((n, nm))
+        self._ys[:] = 0.0
         self._ys[:, -1] = self.locations
-        self._Ps = np.repeat(self.P0[None], n, axis=0)
-        self._mu = np.full(n, 1.0 / n)
+        self._Ps[:] = self.P0
+        self._mu[:] = 1.0 / len(self.locations)
         self.outliers = 0
         self.resets = 0
         self.onsets = 0
-        self._rejected = np.zeros(self.nz, dtype=int)
-        self._screen = SensorScreen(self.nz, self.settings.stuck_after)
-        self._q_good = np.zeros(self.nq)
-        self._estimate = self._output(0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0, 0, False)
+        self._rejected[:] = 0
+        self._screen.reset()
+        self._q_good[:] = 0.0
+        self._dropped = 0
+        y, var = np.empty(self.ny), np.empty(self.ny)
+        self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
+        e, used = np.zeros(self.nz), np.zeros(self.nz, bool)
+        self._estimate = self._output(0.0, e, used, 0, False, y, var)
 
     @property
     def estimate(self) -> Estimate:
@@ -481,96 +509,57 @@ class PushImm:
 
         """
         u, z = step_arguments(u_prev, z, self.robot.nu, self.nz)
-        usable = self._screen(z)
+        nz, ny = self.nz, self.ny
+        e, used, y, var = np.empty(nz), np.empty(nz, bool), np.empty(ny), np.empty(ny)
         try:
-            result, reason = self._filter(u, z, usable)
+            nis, gated, reason = self._filter(u, z, e, used, y, var)
         except (ValueError, np.linalg.LinAlgError) as err:
-            result = None
             reason = f"the model or the update failed ({err})"
         reinit = reason is not None
         if reinit:
-            self._reinitialise(z, usable, reason or "")
-            result = (0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0, None)
-        nis, e, used, gated, mixture = result
-        dropped = self.nz - int(np.count_nonzero(usable))
-        self._estimate = self._output(nis, e, used, dropped, gated, reinit, mixture)
+            self._reinitialise(z, self._usable, reason)
+            nis, gated, e[:], used[:] = 0.0, 0, 0.0, False
+            self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
+        self._estimate = self._output(nis, e, used, gated, reinit, y, var)
         return self._estimate
 
-    def _filter(self, u: np.ndarray, z: np.ndarray, usable: np.ndarray) -> tuple[tuple, str | None]:
-        """Mix, predict, test for an onset, gate and update every mode; check for divergence.
+    def _filter(
+        self,
+        u: np.ndarray,
+        z: np.ndarray,
+        e: np.ndarray,
+        used: np.ndarray,
+        y: np.ndarray,
+        var: np.ndarray,
+    ) -> tuple[float, int, str | None]:
+        """Screen, mix, predict, test for an onset, gate and update every mode; check them.
 
         Pinocchio is called once for the bank at the mixed modes (ABA's
         derivatives, for the step; RK4 calls it again for its further stages)
         and once at the predicted ones (for the ankle force); around those
         calls the compiled kernels below split the modes into the robot's bank
-        and do the algebra, on (modes, ny, ny) stacks. Returns ``(nis, e,
-        used, gated, mixture)`` (the mixture's ``y``, variances and offset of
-        ``f_z``, as :func:`_combine_kernel` makes them) and the divergence
-        found (None: none).
+        and do the algebra, on (modes, ny, ny) stacks. Writes the innovation
+        ``e`` (nz,), the components ``used`` (nz,) and the mixture's ``y`` and
+        variances ``var`` (ny,); returns the NIS, the components gated and the
+        divergence found (None: none).
         """
-        robot, nx, ny, s, bank = self.robot, self.nx, self.ny, self.settings, self._bank
-        ys, Ps, c, p, r = self._ys_next, self._Ps_next, self._c, self._p, self._r
-        terms, xs = self._terms, ys[:, :nx]
-        mixed = (self._pi, self._mu, self._ys, self._Ps, self.r_max, u, terms, c, ys, Ps, p, r)
-        if not _mix_kernel(*mixed):
-            robot._check_many(xs, u, p, r)
+        robot, bank = self.robot, self._bank
+        ok, self._dropped = _mix_kernel(*self._mix_args, z, u)
+        if not ok:
+            robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
         # Prediction (eqs. 13, 15, 16): one step from ABA's derivatives at the
         # mixed modes (RK4's further stages need Pinocchio between them, the
         # others are compiled in the propagation), the anchor r = r_j (a scalar
         # update per mode), then eq. (14) at the result.
         bank.derivatives()
-        rk4 = self.integrator == "rk4"
-        if rk4:
+        if self.integrator == "rk4":
+            xs, p, r = self._ys[:, : self.nx], self._p, self._r
             robot._bank_predict(bank, xs, u, p, r, "rk4", self._x_next, self._step_jac)
-        if not _propagate_kernel(
-            self._steps,
-            self.integrator == "taylor",
-            not rk4,
-            self._x_next,
-            self._step_jac,
-            self._F,
-            self.S,
-            self.locations,
-            self._anchor_var,
-            self.r_max,
-            u,
-            terms,
-            ys,
-            Ps,
-            p,
-            r,
-        ):
-            robot._check_many(xs, u, p, r)
+        if not _propagate_kernel(*self._propagate_args, u):
+            robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
         bank.derivatives()
-        e, used, y, var = np.empty(self.nz), np.empty(self.nz, bool), np.empty(ny), np.empty(ny)
-        status, nis, gated, best, first_gated, bias = _update_all_kernel(
-            self._forces,
-            p,
-            self._force,
-            self._force_jac,
-            z,
-            usable,
-            self._Hs,
-            self.T,
-            self._curvature,
-            c,
-            self._gate1,
-            self._onset,
-            self._onset_var,
-            self.r_max,
-            s.mode_floor,
-            s.locate_significance,
-            s.reinit_after,
-            self._limits,
-            ys,
-            Ps,
-            self._rejected,
-            self._q_good,
-            self._mu,
-            e,
-            used,
-            y,
-            var,
+        status, nis, gated, best, first_gated, self._bias = _update_all_kernel(
+            *self._update_args, z, e, used, y, var
         )
         if best > self._onset or first_gated:
             # An onset: the push jumped, and the kernel opened its variance in
@@ -582,26 +571,24 @@ class PushImm:
         self.outliers += gated
         if status == _SINGULAR:
             raise np.linalg.LinAlgError("an innovation covariance is not positive definite")
-        self._ys, self._ys_next = ys, self._ys
-        self._Ps, self._Ps_next = Ps, self._Ps
         reason = None
         if status == _REJECTED:
             reason = "a measurement component was rejected on consecutive steps"
         elif status == _DIVERGED:
             reason = "the estimate or its covariance diverged"
-        return (nis, e, used, gated, (y, var, bias)), reason
+        return nis, gated, reason
 
     def _reinitialise(self, z: np.ndarray, usable: np.ndarray, reason: str) -> None:
         """Every mode back to the latest good angles, zero velocity and push, ``P0``."""
-        nq, n = self.nq, len(self.locations)
+        nq = self.nq
         q = np.where(usable[:nq], z[:nq], self._q_good)
         q = np.clip(np.where(np.isfinite(q), q, 0.0), self.robot.q_lower, self.robot.q_upper)
-        self._ys = np.zeros_like(self._ys)
+        self._ys[:] = 0.0
         self._ys[:, :nq] = q
         self._ys[:, self.nx] = self._bias[0]  # the sensor's offset outlives a divergence
         self._ys[:, -1] = self.locations
-        self._Ps = np.repeat(self.P0[None], n, axis=0)
-        self._mu = np.full(n, 1.0 / n)
+        self._Ps[:] = self.P0
+        self._mu[:] = 1.0 / len(self.locations)
         self._rejected[:] = 0
         self.resets += 1
         logger.warning("push IMM re-initialised: %s.", reason)
@@ -611,23 +598,17 @@ class PushImm:
         nis: float,
         e: np.ndarray,
         used: np.ndarray,
-        dropped: int,
         gated: int,
         reinit: bool,
-        mixture: tuple[np.ndarray, np.ndarray, tuple[float, float]] | None = None,
+        y: np.ndarray,
+        var: np.ndarray,
     ) -> Estimate:
-        """The :class:`Estimate` of the mixture; ``e`` (nz,) finite and ``used`` (nz,) fresh.
+        """The :class:`Estimate` of the mixture ``y``, ``var`` (ny,) (:func:`_combine_kernel`).
 
-        Its ``y`` and variances are ``(x, p, r)``'s; the offset of ``f_z`` is its
-        ``force_bias`` (and :attr:`force_bias`, with its standard deviation).
-        ``mixture``: those three (:func:`_combine_kernel`), if the update made
-        them already.
+        ``e`` (nz,) finite and ``used`` (nz,), ``y`` and ``var`` are fresh arrays;
+        ``y`` and the variances are ``(x, p, r)``'s; the offset of ``f_z`` is
+        its ``force_bias`` (and :attr:`force_bias`, with its standard deviation).
         """
-        if mixture is None:
-            y, var = np.empty(self.ny), np.empty(self.ny)
-            self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
-        else:
-            y, var, self._bias = mixture
         nx = self.nx
         return Estimate(  # positional, in the order of the fields
             y[:nx].copy(),
@@ -638,7 +619,7 @@ class PushImm:
             nis,
             e,
             used,
-            dropped,
+            self._dropped,
             gated,
             self.outliers,
             reinit,
@@ -662,28 +643,41 @@ _SINGULAR, _REJECTED, _DIVERGED = 1, 2, 3
 
 @numba.njit(cache=True)
 def _mix_kernel(
+    screen: tuple,
+    usable: np.ndarray,
     pi: np.ndarray,
-    mu: np.ndarray,
-    ys: np.ndarray,
-    Ps: np.ndarray,
     r_max: float,
-    u: np.ndarray,
     terms: tuple,
+    ys_prev: np.ndarray,
+    Ps_prev: np.ndarray,
     c: np.ndarray,
-    ys0: np.ndarray,
-    Ps0: np.ndarray,
     p: np.ndarray,
     r: np.ndarray,
-) -> bool:
-    """IMM mixing into ``c`` (n,), ``ys0`` (n, ny), ``Ps0`` (n, ny, ny), then the robot's bank.
+    mu: np.ndarray,
+    ys0: np.ndarray,
+    Ps0: np.ndarray,
+    z: np.ndarray,
+    u: np.ndarray,
+) -> tuple[bool, int]:
+    """The measurement's screen, then IMM mixing of the modes in place, then the robot's bank.
 
-    ``c_j = sum_i pi_ij mu_i``, ``mu_i|j = pi_ij mu_i / c_j``, ``y_0j = sum_i
-    mu_i|j y_i``, ``P_0j = sum_i mu_i|j (P_i + (y_i - y_0j)(y_i - y_0j)')``.
-    The mixed modes' pushes go to ``p`` (n,) [N], their locations clamped
-    onto ``[0, r_max]`` to ``r`` (n,) [m] (as np.clip: NaN stays), and the
-    modes with the torque ``u`` (nu,) [N m] into the robot's bank
-    (:func:`_bank_points`; False when a mode fails its checks).
+    First :func:`rt_balance.estimator._screen_kernel` of ``z`` (nz,) into
+    ``usable`` (nz,) bool (``screen``: :attr:`SensorScreen.state`). The modes
+    ``ys0`` (n, ny), ``Ps0`` (n, ny, ny) are mixed in place:
+
+    ``c_j = sum_i pi_ij mu_i`` into ``c`` (n,), ``mu_i|j = pi_ij mu_i / c_j``,
+    ``y_0j = sum_i mu_i|j y_i``, ``P_0j = sum_i mu_i|j (P_i + (y_i -
+    y_0j)(y_i - y_0j)')``, the modes ``y_i``, ``P_i`` first copied to
+    ``ys_prev``, ``Ps_prev``. The mixed modes' pushes go to ``p`` (n,) [N],
+    their locations clamped onto ``[0, r_max]`` to ``r`` (n,) [m] (as
+    np.clip: NaN stays), and the modes with the torque ``u`` (nu,) [N m]
+    into the robot's bank (:func:`_bank_points`). Returns whether every mode
+    passed its checks and the number of components the screen dropped.
     """
+    dropped = _screen_kernel(z, screen[0], screen[1], screen[2], screen[3], usable)
+    ys_prev[:] = ys0
+    Ps_prev[:] = Ps0
+    ys, Ps = ys_prev, Ps_prev
     n, ny = ys.shape
     for j in range(n):
         acc = 0.0
@@ -707,7 +701,7 @@ def _mix_kernel(
             for b in range(a):
                 Ps0[j, a, b] = Ps0[j, b, a]
     _push_arguments(ys0, r_max, p, r)
-    return _bank_points(ys0, u, p, r, terms)
+    return _bank_points(ys0, u, p, r, terms), dropped
 
 
 @numba.njit(cache=True)
@@ -747,12 +741,12 @@ def _propagate_kernel(
     locations: np.ndarray,
     anchor_var: float,
     r_max: float,
-    u: np.ndarray,
     terms: tuple,
     ys: np.ndarray,
     Ps: np.ndarray,
     p: np.ndarray,
     r: np.ndarray,
+    u: np.ndarray,
 ) -> bool:
     """Per mode ``y <- (x+, p, r)``, ``P <- F P F' + S`` (eq. 16), then the anchor ``r = r_j``.
 
@@ -915,8 +909,6 @@ def _update_all_kernel(
     p: np.ndarray,
     f: np.ndarray,
     force_jac: np.ndarray,
-    z: np.ndarray,
-    usable: np.ndarray,
     H: np.ndarray,
     T: np.ndarray,
     curvature: np.ndarray,
@@ -934,6 +926,8 @@ def _update_all_kernel(
     rejected: np.ndarray,
     q_good: np.ndarray,
     mu: np.ndarray,
+    usable: np.ndarray,
+    z: np.ndarray,
     e_mix: np.ndarray,
     used: np.ndarray,
     y: np.ndarray,
