@@ -466,10 +466,11 @@ class PushImm:
         self._screen.reset()
         self._q_good[:] = 0.0
         self._dropped = 0
-        y, var = np.empty(self.ny), np.empty(self.ny)
-        self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
+        x, y, var = np.empty(self.nx), np.empty(self.ny), np.empty(self.ny)
+        self._mixture(x, y, var)
         e, used = np.zeros(self.nz), np.zeros(self.nz, bool)
-        self._estimate = self._output(0.0, e, used, 0, False, y, var)
+        pr = self._pr
+        self._estimate = Estimate(x, pr[0], pr[1], y, var, 0.0, e, used, 0, 0, 0, False, 0, 0.0)
 
     @property
     def estimate(self) -> Estimate:
@@ -510,23 +511,40 @@ class PushImm:
         """
         u, z = step_arguments(u_prev, z, self.robot.nu, self.nz)
         nz, ny = self.nz, self.ny
-        e, used, y, var = np.empty(nz), np.empty(nz, bool), np.empty(ny), np.empty(ny)
+        x, e, used = np.empty(self.nx), np.empty(nz), np.empty(nz, bool)
+        y, var = np.empty(ny), np.empty(ny)
         try:
-            nis, gated, reason = self._filter(u, z, e, used, y, var)
+            nis, gated, reason = self._filter(u, z, x, e, used, y, var)
         except (ValueError, np.linalg.LinAlgError) as err:
             reason = f"the model or the update failed ({err})"
         reinit = reason is not None
         if reinit:
             self._reinitialise(z, self._usable, reason)
             nis, gated, e[:], used[:] = 0.0, 0, 0.0, False
-            self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
-        self._estimate = self._output(nis, e, used, gated, reinit, y, var)
+            self._mixture(x, y, var)
+        self._estimate = Estimate(  # positional, in the order of the fields
+            x,
+            self._pr[0],
+            self._pr[1],
+            y,
+            var,
+            nis,
+            e,
+            used,
+            self._dropped,
+            gated,
+            self.outliers,
+            reinit,
+            self.resets,
+            self._bias[0],
+        )
         return self._estimate
 
     def _filter(
         self,
         u: np.ndarray,
         z: np.ndarray,
+        x: np.ndarray,
         e: np.ndarray,
         used: np.ndarray,
         y: np.ndarray,
@@ -539,9 +557,10 @@ class PushImm:
         and once at the predicted ones (for the ankle force); around those
         calls the compiled kernels below split the modes into the robot's bank
         and do the algebra, on (modes, ny, ny) stacks. Writes the innovation
-        ``e`` (nz,), the components ``used`` (nz,) and the mixture's ``y`` and
-        variances ``var`` (ny,); returns the NIS, the components gated and the
-        divergence found (None: none).
+        ``e`` (nz,), the components ``used`` (nz,) and the mixture
+        (:meth:`_mixture`: ``x`` (nx,), ``y`` and the variances ``var`` (ny,));
+        returns the NIS, the components gated and the divergence found (None:
+        none).
         """
         robot, bank = self.robot, self._bank
         ok, self._dropped = _mix_kernel(*self._mix_args, z, u)
@@ -558,8 +577,8 @@ class PushImm:
         if not _propagate_kernel(*self._propagate_args, u):
             robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
         bank.derivatives()
-        status, nis, gated, best, first_gated, self._bias = _update_all_kernel(
-            *self._update_args, z, e, used, y, var
+        status, nis, gated, best, first_gated, self._bias, self._pr = _update_all_kernel(
+            *self._update_args, z, e, used, x, y, var
         )
         if best > self._onset or first_gated:
             # An onset: the push jumped, and the kernel opened its variance in
@@ -593,39 +612,15 @@ class PushImm:
         self.resets += 1
         logger.warning("push IMM re-initialised: %s.", reason)
 
-    def _output(
-        self,
-        nis: float,
-        e: np.ndarray,
-        used: np.ndarray,
-        gated: int,
-        reinit: bool,
-        y: np.ndarray,
-        var: np.ndarray,
-    ) -> Estimate:
-        """The :class:`Estimate` of the mixture ``y``, ``var`` (ny,) (:func:`_combine_kernel`).
+    def _mixture(self, x: np.ndarray, y: np.ndarray, var: np.ndarray) -> None:
+        """The modes' mixture into ``x`` (nx,), ``y``, ``var`` (ny,); its ``p``, ``r``, offset.
 
-        ``e`` (nz,) finite and ``used`` (nz,), ``y`` and ``var`` are fresh arrays;
-        ``y`` and the variances are ``(x, p, r)``'s; the offset of ``f_z`` is
-        its ``force_bias`` (and :attr:`force_bias`, with its standard deviation).
+        ``y`` and the variances are ``(x, p, r)``'s (:func:`_combine_kernel`);
+        the offset of ``f_z`` goes to :attr:`force_bias`, ``(p, r)`` (``r``
+        on the link) to ``_pr``.
         """
-        nx = self.nx
-        return Estimate(  # positional, in the order of the fields
-            y[:nx].copy(),
-            float(y[nx]),
-            min(max(float(y[nx + 1]), 0.0), self.r_max),
-            y,
-            var,
-            nis,
-            e,
-            used,
-            self._dropped,
-            gated,
-            self.outliers,
-            reinit,
-            self.resets,
-            self._bias[0],
-        )
+        self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
+        self._pr = _estimate_kernel(y, self.r_max, x)
 
 
 # ------------------------------------------------------------ compiled kernels
@@ -930,9 +925,10 @@ def _update_all_kernel(
     z: np.ndarray,
     e_mix: np.ndarray,
     used: np.ndarray,
+    x: np.ndarray,
     y: np.ndarray,
     var: np.ndarray,
-) -> tuple[int, float, int, float, int, tuple[float, float]]:
+) -> tuple[int, float, int, float, int, tuple[float, float], tuple[float, float]]:
     """The bank's update: eq. (14), the onset test, the gate, eqs. (17)-(20), the checks.
 
     First the modes' ankle forces into ``f`` (n, 2) [N] and ``force_jac``
@@ -960,16 +956,17 @@ def _update_all_kernel(
     the divergence bounds of each mode's y from below and above, of its
     variances from above.
 
-    Last, the mixture into ``y`` and ``var`` (ny,) (:func:`_combine_kernel`).
+    Last, the mixture into ``x`` (nx,), ``y`` and ``var`` (ny,)
+    (:func:`_combine_kernel`, :func:`_estimate_kernel`).
 
     Returns:
-        ``(status, nis, gated, best, first_gated, bias)``: status 0, ``_SINGULAR``
+        ``(status, nis, gated, best, first_gated, bias, pr)``: status 0, ``_SINGULAR``
         (no update made), ``_REJECTED`` (a component rejected
         ``reinit_after`` consecutive steps) or ``_DIVERGED``; the mixed NIS;
         the components gated; the best mode's NIS (0 with no component) and
         the components the first gate rejected (an onset when not 0 or when
         best > onset); the offset of ``f_z``'s mean and standard deviation in
-        the mixture (NaN unless status is 0).
+        the mixture and its ``(p, r)`` (NaN unless status is 0).
     """
     segments, weight, q, v, ddq, a_q, a_v, minv, w, jac_a = forces
     _bank_force_kernel(q, v, ddq, segments, a_q, a_v, minv, w, p, weight, jac_a, f, force_jac)
@@ -1041,7 +1038,7 @@ def _update_all_kernel(
     )
     none = (math.nan, math.nan)
     if not math.isfinite(nis):
-        return _SINGULAR, nis, gated, best, first_gated, none
+        return _SINGULAR, nis, gated, best, first_gated, none, none
     for i in range(nz):
         acc = 0.0
         for j in range(n):
@@ -1050,13 +1047,22 @@ def _update_all_kernel(
     if used[:nq].all():
         q_good[:] = z[:nq]
     if rejected.max() >= reinit_after:
-        return _REJECTED, nis, gated, best, first_gated, none
+        return _REJECTED, nis, gated, best, first_gated, none, none
     for j in range(n):
         for a in range(ny):
             if not (limits[0, a] <= ys[j, a] <= limits[1, a] and 0.0 < Ps[j, a, a] < limits[2, a]):
-                return _DIVERGED, nis, gated, best, first_gated, none
+                return _DIVERGED, nis, gated, best, first_gated, none, none
     bias = _combine_kernel(mu, ys, Ps, nx, y, var)
-    return 0, nis, gated, best, first_gated, bias
+    return 0, nis, gated, best, first_gated, bias, _estimate_kernel(y, r_max, x)
+
+
+@numba.njit(cache=True)
+def _estimate_kernel(y: np.ndarray, r_max: float, x: np.ndarray) -> tuple[float, float]:
+    """The state of ``y = (x, p, r)`` (ny,) into ``x`` (nx,); returns ``p``, ``r`` (on the link)."""
+    nx = x.shape[0]
+    for a in range(nx):
+        x[a] = y[a]
+    return y[nx], min(max(y[nx + 1], 0.0), r_max)
 
 
 @numba.njit(cache=True)
