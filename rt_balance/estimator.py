@@ -733,7 +733,7 @@ def _predict_kernel(
         y[i] = x_next[i]
     # The pseudo-measurement r = r_prior, weaker as the push grows.
     var = r_var * (1.0 + (y[nx] / r_prior_push) ** 2)
-    P[:, :] = predict_anchored(F, P, S, y, r_prior, var)
+    P[:, :] = predict_anchored(F[:nx], P, S, y, r_prior, var)
 
 
 @numba.njit(cache=True)

@@ -26,6 +26,7 @@ __all__ = [
     "joseph_step",
     "joseph_update",
     "onto_interval",
+    "picks",
     "predict_anchored",
 ]
 
@@ -36,14 +37,17 @@ def predict_anchored(
 ) -> np.ndarray:
     """``F P F' + S`` (eq. 16), then a scalar pseudo-measurement of ``y[-1]``.
 
-    The pseudo-measurement ``y[-1] = target`` of variance ``var`` moves ``y``
+    ``F`` (k, ny) holds the first k rows of the transition; the other ny - k
+    rows are the identity's (the random walks of the push and its location,
+    and the other constant states), which the products skip. The
+    pseudo-measurement ``y[-1] = target`` of variance ``var`` moves ``y``
     (ny,) in place; its Joseph form reduces exactly to ``P - P_r P_r' / (P_rr +
     var)`` with ``P_r`` the last row. Returns the new (ny, ny) covariance.
     """
-    ny = y.shape[0]
+    k, ny = F.shape
     last = ny - 1
-    FP = np.empty((ny, ny))
-    for a in range(ny):
+    FP = np.empty((k, ny))
+    for a in range(k):
         for b in range(ny):
             acc = 0.0
             for t in range(ny):
@@ -52,11 +56,16 @@ def predict_anchored(
     Pn = np.empty((ny, ny))
     for a in range(ny):
         for b in range(a, ny):  # symmetric: the upper triangle, mirrored
-            acc = S[a, b]
-            for t in range(ny):
-                acc += FP[a, t] * F[b, t]
-            Pn[a, b] = acc
-            Pn[b, a] = acc
+            if a >= k:
+                acc = P[a, b]
+            elif b >= k:
+                acc = FP[a, b]
+            else:
+                acc = 0.0
+                for t in range(ny):
+                    acc += FP[a, t] * F[b, t]
+            Pn[a, b] = acc + S[a, b]
+            Pn[b, a] = Pn[a, b]
     s = Pn[last, last] + var
     gain = (target - y[last]) / s
     pr = Pn[last, :].copy()
@@ -69,26 +78,56 @@ def predict_anchored(
 
 
 @numba.njit(cache=True)
+def picks(H: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(m,) the component each row ``idx[k]`` of ``H`` (nz, ny) picks, or -1.
+
+    A row that is a unit vector (an angle sensor's) picks its component: the
+    products below read it instead of multiplying by the row (the same
+    numbers: the other terms are exact zeros).
+    """
+    m, ny = idx.size, H.shape[1]
+    out = np.full(m, -1)
+    for k in range(m):
+        row, ones, zeros = idx[k], -1, 0
+        for b in range(ny):
+            h = H[row, b]
+            if h == 0.0:
+                zeros += 1
+            elif h == 1.0:
+                ones = b
+        if zeros == ny - 1 and ones >= 0:
+            out[k] = ones
+    return out
+
+
+@numba.njit(cache=True)
 def innovation_covariance(
     P: np.ndarray, H: np.ndarray, T: np.ndarray, idx: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """``P H_u'`` (ny, m) and ``H_u P H_u' + T_uu`` (m, m), ``H_u`` the rows ``idx`` of H."""
     ny, m = P.shape[0], idx.size
+    pick = picks(H, idx)
     PHt = np.empty((ny, m))
-    for a in range(ny):
-        for k in range(m):
-            row = idx[k]
-            acc = 0.0
-            for b in range(ny):
-                acc += P[a, b] * H[row, b]
-            PHt[a, k] = acc
+    for k in range(m):
+        row, c = idx[k], pick[k]
+        for a in range(ny):
+            if c >= 0:
+                PHt[a, k] = P[a, c]
+            else:
+                acc = 0.0
+                for b in range(ny):
+                    acc += P[a, b] * H[row, b]
+                PHt[a, k] = acc
     Sn = np.empty((m, m))
     for k in range(m):
-        row = idx[k]
+        row, c = idx[k], pick[k]
         for col in range(m):
-            acc = 0.0
-            for a in range(ny):
-                acc += H[row, a] * PHt[a, col]
+            if c >= 0:
+                acc = PHt[c, col]
+            else:
+                acc = 0.0
+                for a in range(ny):
+                    acc += H[row, a] * PHt[a, col]
             Sn[k, col] = acc + T[row, idx[col]]
     return PHt, Sn
 
@@ -124,9 +163,11 @@ def joseph_update(
     """
     PHt, Sn = innovation_covariance(P, H, T, idx)
     L, ok = cholesky(Sn)
+    y_new, P_new = y.copy(), P.copy()
     if not ok:
-        return y.copy(), P.copy(), math.nan, math.nan
-    return joseph_step(y, P, H, T, e, idx, PHt, L)
+        return y_new, P_new, math.nan, math.nan
+    nis, logdet = joseph_step(y_new, P_new, H, T, e, idx, PHt, L)
+    return y_new, P_new, nis, logdet
 
 
 @numba.njit(cache=True)
@@ -139,21 +180,24 @@ def joseph_step(
     idx: np.ndarray,
     PHt: np.ndarray,
     L: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """Eqs. (17)-(20) from ``P H_u'`` (ny, m) and the Cholesky factor ``L`` of ``S``.
+) -> tuple[float, float]:
+    """Eqs. (17)-(20) in place on ``y`` (ny,) and ``P`` (ny, ny), from ``P H_u'`` and ``L``.
 
-    ``K = P H_u' S^-1`` with ``S = H_u P H_u' + T_uu``, ``y+ = y + K e_u`` and
-    the Joseph form ``P+ = (I - K H_u) P (I - K H_u)' + K T_uu K'``, made
-    exactly symmetric. The NIS is ``e_u' S^-1 e_u``. Returns ``(y+, P+, NIS,
-    log det S)``; ``y`` and ``P`` are left as they are.
+    ``P H_u'`` (ny, m) and the Cholesky factor ``L`` of ``S = H_u P H_u' +
+    T_uu`` as :func:`innovation_covariance` and :func:`cholesky` make them:
+    ``K = P H_u' S^-1``, ``y+ = y + K e_u`` and the Joseph form ``P+ = (I -
+    K H_u) P (I - K H_u)' + K T_uu K'``, made exactly symmetric. Returns the
+    NIS ``e_u' S^-1 e_u`` and ``log det S``.
 
     The products are grouped for the small sizes: ``A P = P - K (P H_u')'``
     (``H_u P`` is ``(P H_u')'``), then ``P+ = A P + (K T_uu - A P H_u') K'`` on
-    the upper triangle, mirrored. (With the optimal ``K`` the bracket vanishes
-    in exact arithmetic; computed, it is the Joseph form's correction of the
-    rounding that keeps ``P+`` positive definite.)
+    the upper triangle, mirrored (rows of ``H`` that pick a component, as
+    :func:`picks`, read it). With the optimal ``K`` the bracket vanishes in
+    exact arithmetic; computed, it is the Joseph form's correction of the
+    rounding that keeps ``P+`` positive definite.
     """
     ny, m = y.shape[0], idx.size
+    pick = picks(H, idx)
     Kt = np.empty((m, ny + 1))  # S^-1 [P H_u' | e_u]': K' and S^-1 e_u
     for col in range(ny + 1):
         for k in range(m):
@@ -170,12 +214,11 @@ def joseph_step(
     for k in range(m):
         nis += e[idx[k]] * Kt[k, ny]
         logdet += math.log(L[k, k])
-    y_new = np.empty(ny)
     for a in range(ny):
         acc = y[a]
         for k in range(m):
             acc += PHt[a, k] * Kt[k, ny]
-        y_new[a] = acc
+        y[a] = acc
     AP = np.empty((ny, ny))  # (I - K H_u) P
     for a in range(ny):
         for b in range(ny):
@@ -189,19 +232,21 @@ def joseph_step(
             acc = 0.0
             for t in range(m):
                 acc += Kt[t, a] * T[idx[t], idx[k]]
-            row = idx[k]
-            for t in range(ny):
-                acc -= AP[a, t] * H[row, t]
+            row, c = idx[k], pick[k]
+            if c >= 0:
+                acc -= AP[a, c]
+            else:
+                for t in range(ny):
+                    acc -= AP[a, t] * H[row, t]
             M[a, k] = acc
-    Pn = np.empty((ny, ny))
     for a in range(ny):
         for b in range(a, ny):
             acc = AP[a, b]
             for k in range(m):
                 acc += M[a, k] * Kt[k, b]
-            Pn[a, b] = acc
-            Pn[b, a] = acc
-    return y_new, Pn, nis, 2.0 * logdet
+            P[a, b] = acc
+            P[b, a] = acc
+    return nis, 2.0 * logdet
 
 
 @numba.njit(cache=True)

@@ -767,7 +767,7 @@ def _propagate_kernel(
             F[j, a, nm - 2] = jac[j, a, width - 2]
             F[j, a, nm - 1] = jac[j, a, width - 1]
             ys[j, a] = x_next[j, a]
-        Ps[j] = predict_anchored(F[j], Ps[j], S, ys[j], locations[j], anchor_var)
+        Ps[j] = predict_anchored(F[j, :nx], Ps[j], S, ys[j], locations[j], anchor_var)
     _push_arguments(ys, r_max, p, r)
     return _bank_points(ys, u, p, r, terms)
 
@@ -873,18 +873,15 @@ def _update_kernel(
     loglik = np.zeros(n)
     nis_out = 0.0
     for j in range(n):
-        P = Ps[j]
         if idx.size:
             if not math.isfinite(nis[j]):
                 return math.nan
-            y, P, nis_j, logdet = joseph_step(ys[j], P, H[j], Ts[j], e[j], idx, PHt[j], Ls[j])
-            ys[j] = y
+            nis_j, logdet = joseph_step(ys[j], Ps[j], H[j], Ts[j], e[j], idx, PHt[j], Ls[j])
             loglik[j] = -0.5 * (nis_j + logdet)
             nis_out += c[j] * nis_j
         else:
-            P = 0.5 * (P + P.T)
-        Ps[j] = P
-        onto_interval(ys[j], P, 0.0, r_max)
+            Ps[j] = 0.5 * (Ps[j] + Ps[j].T)
+        onto_interval(ys[j], Ps[j], 0.0, r_max)
     ip = ys.shape[1] - 2  # the push
     significance = 0.0
     for j in range(n):

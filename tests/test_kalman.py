@@ -45,14 +45,15 @@ def test_joseph_update_reports_a_singular_innovation_covariance():
 
 
 def test_predict_anchored_is_eq_16_then_the_scalar_anchor():
-    """``F P F' + S``, then the pseudo-measurement ``y[-1] = target`` of variance ``var``."""
+    """``F P F' + S`` (F's last rows the identity's), then the anchor ``y[-1] = target``."""
     rng = np.random.default_rng(5)
-    ny = 7
-    F, P, S = rng.standard_normal((ny, ny)), spd(rng, ny), spd(rng, ny)
+    ny, k = 7, 4  # the first k rows of F given, the others the identity's
+    F, P, S = np.eye(ny), spd(rng, ny), spd(rng, ny)
+    F[:k] = rng.standard_normal((k, ny))
     y = rng.standard_normal(ny)
     target, var = 0.4, 0.02
     moved = y.copy()
-    P_new = predict_anchored(F, P, S, moved, target, var)
+    P_new = predict_anchored(F[:k], P, S, moved, target, var)
     Pp = F @ P @ F.T + S
     k = Pp[:, -1] / (Pp[-1, -1] + var)
     np.testing.assert_allclose(moved, y + k * (target - y[-1]), rtol=1e-12, atol=1e-12)
