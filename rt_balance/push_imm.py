@@ -159,10 +159,16 @@ re-initialisation at the onset of 7 of the 8 runs of the 42 N push and the 50 N
 pulse). Started with a push already acting (``P0``'s 20 N), the first steps
 are over-confident: the ANEES of 50 runs from a push drawn from ``P0`` is
 8-12, from the ankle force's velocity-squared terms while the push is still
-tens of newtons off. Four modes cost about three EKF steps
-(benchmarks/bench_estimator.py): half of it the bank's Pinocchio calls (one
-per RK4 stage and one for the forces, every mode at once), half this
-module's algebra and the calls into it.
+tens of newtons off. Four modes cost less than two EKF steps
+(benchmarks/bench_estimator.py; about 50 us with the Taylor step): a third
+of it the bank's two Pinocchio calls (ABA's derivatives at the mixed and
+at the predicted modes, every mode at once; RK4 adds one per further
+stage), the rest this module's compiled algebra and the calls into it.
+Measured in place, each NumPy call and attribute look-up between the kernels
+cost several times what it costs in a loop of its own, so the kernels take
+their fixed arguments from tuples made once (:meth:`_attach_bank`), the
+sensor screen runs inside the mixing and the estimate's fields come out of
+the update kernel.
 
 Hardening as in :class:`~rt_balance.estimator.Ekf`: Joseph-form updates kept
 symmetric; non-finite, absurd or stuck components dropped; a component whose
@@ -989,7 +995,7 @@ def _update_all_kernel(
                     for k in range(nq):
                         acc += curvature[row, a, k] * Ps[j, k, b]
                     CP[row, a, b] = acc
-                acc = 0.0
+            acc = 0.0
             for a in range(nq):
                 acc += CP[row, a, a]
             df[row] = 0.5 * acc
