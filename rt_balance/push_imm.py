@@ -448,7 +448,7 @@ class PushImm:
         state = self.__dict__.copy()
         for name in ("_bank", "_terms", "_forces", "_steps"):
             del state[name]
-        for name in ("_mix_args", "_propagate_args", "_update_args"):
+        for name in ("_mix_args", "_propagate_args", "_update_args"):  # they hold the bank's
             del state[name]
         return state
 
@@ -583,7 +583,7 @@ class PushImm:
         if not _propagate_kernel(*self._propagate_args, u):
             robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
         bank.derivatives()
-        status, nis, gated, best, first_gated, self._bias, self._pr = _update_all_kernel(
+        status, nis, gated, best, first_gated, bias, pr = _update_all_kernel(
             *self._update_args, z, e, used, x, y, var
         )
         if best > self._onset or first_gated:
@@ -601,6 +601,8 @@ class PushImm:
             reason = "a measurement component was rejected on consecutive steps"
         elif status == _DIVERGED:
             reason = "the estimate or its covariance diverged"
+        else:  # the mixture's offset outlives a re-initialisation: only a good one is kept
+            self._bias, self._pr = bias, pr
         return nis, gated, reason
 
     def _reinitialise(self, z: np.ndarray, usable: np.ndarray, reason: str) -> None:

@@ -568,6 +568,26 @@ def test_push_imm_faults_stay_finite(kind):
         assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
 
 
+def test_push_imm_keeps_a_finite_offset_through_its_re_initialisations():
+    """A force sensor 300 N off for 60 ms: rejected on consecutive steps, the bank
+    re-initialises, keeping the last good offset of ``f_z``, and finds the push again.
+
+    (A re-initialisation once took the failed update's NaN offset: every later
+    step diverged and restarted, 148 times in this run, and the push was lost.)
+    """
+    from rt_balance.push_imm import PushImm
+
+    def fault(k, z):
+        return z + np.array([0.0, 0.0, 0.0, 300.0]) * (100 <= k < 106)
+
+    t, _xs, _, _, ests = simulate(
+        piecewise([(0.5, 30.0, HEAD)]), 2.5, seed=3, fault=fault, ekf=PushImm(ROBOT)
+    )
+    assert 1 <= ests[-1].resets <= 10
+    assert all(math.isfinite(e.force_bias) and np.all(np.isfinite(e.y)) for e in ests)
+    assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
+
+
 @pytest.mark.parametrize("integrator", ["rk4", "euler"])
 def test_push_imm_with_the_other_integrators(integrator):
     """The bank runs with each integrator: a 42 N head push tracked within 2 N.
