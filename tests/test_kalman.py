@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from rt_balance.kalman import cholesky, innovation_covariance, joseph_update, predict_anchored
+from rt_balance.kalman import (
+    cholesky,
+    innovation_covariance,
+    joseph_update,
+    picks,
+    predict_anchored,
+)
 
 
 def spd(rng, n):
@@ -11,17 +17,23 @@ def spd(rng, n):
     return A @ A.T + 0.1 * np.eye(n)
 
 
+@pytest.mark.parametrize("sensors", [False, True])
 @pytest.mark.parametrize("idx", [[0, 1, 2, 3], [0, 2, 3], [3]])
-def test_joseph_update_is_the_textbook_joseph_form(idx):
+def test_joseph_update_is_the_textbook_joseph_form(idx, sensors):
     """``K = P H' S^-1``, ``y + K e``, ``(I - K H) P (I - K H)' + K T K'``, the NIS and log det S.
 
     On a subset of the components (the others dropped) and a measurement noise
-    with correlated rows; the result exactly symmetric.
+    with correlated rows; the result exactly symmetric. With ``sensors`` the
+    first two rows of H pick a component each, as the angle sensors' do
+    (:func:`rt_balance.kalman.picks`).
     """
     rng = np.random.default_rng(len(idx))
     ny, nz = 7, 4
     P, T = spd(rng, ny), spd(rng, nz)
     H, y, e = rng.standard_normal((nz, ny)), rng.standard_normal(ny), rng.standard_normal(nz)
+    if sensors:
+        H[:2] = np.eye(ny)[[0, 1]]
+        assert picks(H, np.array(idx)).tolist() == [k if k < 2 else -1 for k in idx]
     y_new, P_new, nis, logdet = joseph_update(y, P, H, T, e, np.array(idx))
     Hu, Tu, eu = H[idx], T[np.ix_(idx, idx)], e[idx]
     S = Hu @ P @ Hu.T + Tu
