@@ -28,6 +28,7 @@ the single model shared by the trajectory optimisers, the EKF and the library.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -1062,14 +1063,13 @@ class _Bank:
         self.a_q = _diagonal_blocks(d.ddq_dq, n, nq)
         self.a_v = _diagonal_blocks(d.ddq_dv, n, nq)
         self.minv = _diagonal_blocks(d.Minv, n, nq)
-
-    def derivatives(self) -> None:
-        """ABA and its derivatives at every point, into ``ddq``, ``a_q``, ``a_v``, ``minv``."""
-        pin.computeABADerivatives(self.tree, self.data, *self.flat)
-
-    def accelerations(self) -> None:
-        """ABA's accelerations at every point, into ``ddq``."""
-        pin.aba(self.tree, self.data, *self.flat)
+        # Bound calls: a filter makes two a step, and a method's frame and
+        # look-ups cost 0.4 us of each (7 us) there.
+        self.derivatives = functools.partial(pin.computeABADerivatives, self.tree, d, *self.flat)
+        """``()``: ABA and its derivatives at every point, into ``ddq``, ``a_q``, ``a_v``,
+        ``minv``."""
+        self.accelerations = functools.partial(pin.aba, self.tree, d, *self.flat)
+        """``()``: ABA's accelerations at every point, into ``ddq``."""
 
 
 def _disjoint_copies(model: pin.Model, n: int) -> pin.Model:
