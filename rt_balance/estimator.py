@@ -619,17 +619,18 @@ class SensorScreen:
 def step_arguments(
     u_prev: np.ndarray, z: np.ndarray, nu: int, nz: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A filter step's ``u(k-1)`` (nu,) [N m] and ``z(k)`` (nz,) as checked float arrays.
+    """Checked float copies of a filter step's ``u(k-1)`` (nu,) [N m] and ``z(k)`` (nz,).
 
-    They are the arguments themselves where those are float arrays already:
-    the filters only read them during the step.
+    Copies, so contiguous and writable whatever the caller passes: the layout
+    the compiled kernels are built for (a strided or read-only array would
+    make numba compile them again, seconds, in the middle of a run).
 
     Raises:
         ValueError: A wrong shape, or ``u_prev`` not finite (``z`` may be anything).
 
     """
-    u = np.asarray(u_prev, dtype=float)
-    z = np.asarray(z, dtype=float)
+    u = np.array(u_prev, dtype=float)
+    z = np.array(z, dtype=float)
     if u.shape != (nu,) or z.shape != (nz,):
         raise ValueError(
             f"u_prev must have shape ({nu},) and z ({nz},), got {u.shape} and {z.shape}."

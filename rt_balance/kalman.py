@@ -83,7 +83,8 @@ def picks(H: np.ndarray, idx: np.ndarray) -> np.ndarray:
 
     A row that is a unit vector (an angle sensor's) picks its component: the
     products below read it instead of multiplying by the row (the same
-    numbers: the other terms are exact zeros).
+    numbers for a finite P: the other terms are exact zeros; a non-finite
+    entry elsewhere in P no longer spreads through them).
     """
     m, ny = idx.size, H.shape[1]
     out = np.full(m, -1)
@@ -183,8 +184,9 @@ def joseph_step(
 ) -> tuple[float, float]:
     """Eqs. (17)-(20) in place on ``y`` (ny,) and ``P`` (ny, ny), from ``P H_u'`` and ``L``.
 
-    ``P H_u'`` (ny, m) and the Cholesky factor ``L`` of ``S = H_u P H_u' +
-    T_uu`` as :func:`innovation_covariance` and :func:`cholesky` make them:
+    ``P H_u'`` (ny, m, a separate array) and the Cholesky factor ``L`` of
+    ``S = H_u P H_u' + T_uu`` from this ``P``, as :func:`innovation_covariance`
+    and :func:`cholesky` make them:
     ``K = P H_u' S^-1``, ``y+ = y + K e_u`` and the Joseph form ``P+ = (I -
     K H_u) P (I - K H_u)' + K T_uu K'``, made exactly symmetric. Returns the
     NIS ``e_u' S^-1 e_u`` and ``log det S``.

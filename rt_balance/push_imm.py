@@ -346,17 +346,16 @@ class PushImm:
         self.nq, self.nx, self.ny, self.nz = nq, nx, nx + 2, nq + 2
         self.nm = nx + 3  # a mode's state (x, b, p, r)
         self.r_max = float(robot.lengths[robot.push_link])
-        self.integrator = s.integrator
-        """The prediction's integrator, ``"auto"`` resolved (:class:`PushImmSettings`)."""
+        self._integrator = s.integrator
         if s.integrator == "auto":
             slow = robot.fastest_mode() * robot.T <= s.taylor_below
-            self.integrator = "taylor" if slow else "rk4"
+            self._integrator = "taylor" if slow else "rk4"
         n = s.locations
         self.locations = np.array([self.r_max]) if n == 1 else np.linspace(0.0, self.r_max, n)
         nm = self.nm
         spacing = self.r_max / max(n - 1, 1)
         self._anchor_var = (0.5 * spacing) ** 2
-        self.S = np.diag(
+        self._S = np.diag(
             np.concatenate(
                 (
                     np.full(nq, s.angle_std**2),
@@ -366,7 +365,7 @@ class PushImm:
             )
         )
         force_var = s.force_noise**2 + s.force_model_std**2
-        self.T = np.diag(np.concatenate((np.full(nq, s.angle_noise**2), [force_var] * 2)))
+        self._T = np.diag(np.concatenate((np.full(nq, s.angle_noise**2), [force_var] * 2)))
         # The force's curvature in the angles (2, nq, nq), at the unpushed equilibrium.
         self._curvature = np.zeros((2, nq, nq))
         if s.angle_curvature:
@@ -434,10 +433,11 @@ class PushImm:
         s, ys, Ps, p, r, c = self.settings, self._ys, self._Ps, self._p, self._r, self._c
         self._mix_args = (self._screen.state, self._usable, self._pi, self.r_max, self._terms)
         self._mix_args += (self._ys_prev, self._Ps_prev, c, p, r, self._mu, ys, Ps)
-        self._propagate_args = (self._steps, self.integrator == "taylor", self.integrator != "rk4")
-        self._propagate_args += (self._x_next, self._step_jac, self._F, self.S, self.locations)
+        rk4 = self._integrator == "rk4"
+        self._propagate_args = (self._steps, self._integrator == "taylor", not rk4)
+        self._propagate_args += (self._x_next, self._step_jac, self._F, self._S, self.locations)
         self._propagate_args += (self._anchor_var, self.r_max, self._terms, ys, Ps, p, r)
-        self._update_args = (self._forces, p, self._force, self._force_jac, self._Hs, self.T)
+        self._update_args = (self._forces, p, self._force, self._force_jac, self._Hs, self._T)
         self._update_args += (self._curvature, c, self._gate1, self._onset, self._onset_var)
         self._update_args += (self.r_max, s.mode_floor, s.locate_significance, s.reinit_after)
         self._update_args += (self._limits, ys, Ps, self._rejected, self._q_good, self._mu)
@@ -482,6 +482,25 @@ class PushImm:
     def estimate(self) -> Estimate:
         """The latest estimate."""
         return self._estimate
+
+    @property
+    def integrator(self) -> str:
+        """The prediction's integrator, ``"auto"`` resolved (:class:`PushImmSettings`)."""
+        return self._integrator
+
+    @property
+    def S(self) -> np.ndarray:
+        """(nm, nm) each mode's process noise per step, of ``(x, b, p, r)`` (from the settings).
+
+        This property, :attr:`T` and :attr:`integrator` are fixed at
+        construction: the kernels hold them.
+        """
+        return self._S
+
+    @property
+    def T(self) -> np.ndarray:
+        """(nz, nz) the measurement noise, the force rows' allowance included."""
+        return self._T
 
     @property
     def mode_probabilities(self) -> np.ndarray:
@@ -563,10 +582,10 @@ class PushImm:
         and once at the predicted ones (for the ankle force); around those
         calls the compiled kernels below split the modes into the robot's bank
         and do the algebra, on (modes, ny, ny) stacks. Writes the innovation
-        ``e`` (nz,), the components ``used`` (nz,) and the mixture
-        (:meth:`_mixture`: ``x`` (nx,), ``y`` and the variances ``var`` (ny,));
-        returns the NIS, the components gated and the divergence found (None:
-        none).
+        ``e`` (nz,), the components ``used`` (nz,) and, when no divergence is
+        found, the mixture (:meth:`_mixture`: ``x`` (nx,), ``y`` and the
+        variances ``var`` (ny,)); returns the NIS, the components gated and
+        the divergence found (None: none).
         """
         robot, bank = self.robot, self._bank
         ok, self._dropped = _mix_kernel(*self._mix_args, z, u)
@@ -577,7 +596,7 @@ class PushImm:
         # others are compiled in the propagation), the anchor r = r_j (a scalar
         # update per mode), then eq. (14) at the result.
         bank.derivatives()
-        if self.integrator == "rk4":
+        if self._integrator == "rk4":
             xs, p, r = self._ys[:, : self.nx], self._p, self._r
             robot._bank_predict(bank, xs, u, p, r, "rk4", self._x_next, self._step_jac)
         if not _propagate_kernel(*self._propagate_args, u):
@@ -758,8 +777,8 @@ def _propagate_kernel(
     fr]``, which fill ``F`` (n, ny, ny) of eq. (13). With ``step`` they are
     first made here from the bank's ABA derivatives at the modes (``steps``:
     :attr:`PushImm._steps`, as :func:`rt_balance.robot._bank_step_kernel`
-    takes them; the Taylor step or Euler's); without, they are RK4's, made
-    before. The anchored modes' pushes and clamped locations go to ``p``,
+    takes them; the Taylor step if ``taylor``, else Euler's); without, they
+    are RK4's, made before. The anchored modes' pushes and clamped locations go to ``p``,
     ``r`` (n,) and the modes into the robot's bank, as in :func:`_mix_kernel`.
     """
     if step:
@@ -961,8 +980,9 @@ def _update_all_kernel(
     the divergence bounds of each mode's y from below and above, of its
     variances from above.
 
-    Last, the mixture into ``x`` (nx,), ``y`` and ``var`` (ny,)
-    (:func:`_combine_kernel`, :func:`_estimate_kernel`).
+    Last, if status is 0, the mixture into ``x`` (nx,), ``y`` and ``var``
+    (ny,) (:func:`_combine_kernel`, :func:`_estimate_kernel`); otherwise
+    they are left as they are.
 
     Returns:
         ``(status, nis, gated, best, first_gated, bias, pr)``: status 0, ``_SINGULAR``
@@ -1063,7 +1083,10 @@ def _update_all_kernel(
 
 @numba.njit(cache=True)
 def _estimate_kernel(y: np.ndarray, r_max: float, x: np.ndarray) -> tuple[float, float]:
-    """The state of ``y = (x, p, r)`` (ny,) into ``x`` (nx,); returns ``p``, ``r`` (on the link)."""
+    """The state of ``y = (x, p, r)`` (ny,) into ``x`` (nx,); returns ``p`` [N], ``r`` [m].
+
+    ``r`` onto the link, ``[0, r_max]``.
+    """
     nx = x.shape[0]
     for a in range(nx):
         x[a] = y[a]

@@ -568,6 +568,32 @@ def test_push_imm_faults_stay_finite(kind):
         assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
 
 
+def test_filters_take_any_array_layout_without_compiling_again():
+    """A read-only or strided ``z`` (a driver's buffer, a column of a log) and ``u``:
+    the same estimate, and no new compiled signature (numba took seconds for
+    one, in the middle of a run, when the arguments reached the kernels as given).
+    """
+    from rt_balance import estimator, push_imm
+    from rt_balance.push_imm import PushImm
+
+    kernels = [push_imm._mix_kernel, push_imm._propagate_kernel, push_imm._update_all_kernel]
+    kernels += [estimator._screen_kernel]
+    rest = np.array([0.01, -0.02, 0.3, ROBOT.total_mass * ROBOT.g])
+    log = np.tile(rest, (3, 1)).T  # its columns are strided
+    frozen = rest.copy()
+    frozen.flags.writeable = False
+    u = np.array([1.0, -2.0])
+    u_frozen = u.copy()
+    u_frozen.flags.writeable = False
+    for make in (Ekf, PushImm):
+        reference = make(ROBOT).step(u, rest.copy())
+        counts = [len(k.signatures) for k in kernels]
+        for z, u_in in ((log[:, 1], u), (frozen, u_frozen)):
+            est = make(ROBOT).step(u_in, z)
+            np.testing.assert_array_equal(est.y, reference.y)
+        assert [len(k.signatures) for k in kernels] == counts
+
+
 def test_push_imm_keeps_a_finite_offset_through_its_re_initialisations():
     """A force sensor 300 N off for 60 ms: rejected on consecutive steps, the bank
     re-initialises, keeping the last good offset of ``f_z``, and finds the push again.
@@ -631,6 +657,10 @@ def test_auto_integrator_follows_the_stances_fastest_mode():
         assert PushImm(robot).integrator == want
         assert PushImm(robot, PushImmSettings(integrator="rk4")).integrator == "rk4"
     assert ROBOT.fastest_mode() * ROBOT.T < 0.1 < three.fastest_mode() * three.T
+    imm = PushImm(ROBOT)
+    for name in ("integrator", "S", "T"):  # fixed at construction: the kernels hold them
+        with pytest.raises(AttributeError):
+            setattr(imm, name, getattr(imm, name))
 
 
 def test_an_unknown_integrator_is_one_clear_error():
