@@ -22,11 +22,15 @@ import numpy as np
 
 __all__ = [
     "cholesky",
+    "cholesky_into",
     "innovation_covariance",
+    "innovation_covariance_into",
     "joseph_step",
+    "joseph_step_into",
     "joseph_update",
     "onto_interval",
     "picks",
+    "picks_into",
     "predict_anchored",
 ]
 
@@ -86,8 +90,16 @@ def picks(H: np.ndarray, idx: np.ndarray) -> np.ndarray:
     numbers for a finite P: the other terms are exact zeros; a non-finite
     entry elsewhere in P no longer spreads through them).
     """
+    out = np.empty(idx.size, dtype=np.int64)
+    picks_into(H, idx, out)
+    return out
+
+
+@numba.njit(cache=True)
+def picks_into(H: np.ndarray, idx: np.ndarray, out: np.ndarray) -> None:
+    """:func:`picks` into ``out`` (m,) int."""
     m, ny = idx.size, H.shape[1]
-    out = np.full(m, -1)
+    out[:] = -1
     for k in range(m):
         row, ones, zeros = idx[k], -1, 0
         for b in range(ny):
@@ -98,7 +110,6 @@ def picks(H: np.ndarray, idx: np.ndarray) -> np.ndarray:
                 ones = b
         if zeros == ny - 1 and ones >= 0:
             out[k] = ones
-    return out
 
 
 @numba.njit(cache=True)
@@ -107,8 +118,26 @@ def innovation_covariance(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``P H_u'`` (ny, m) and ``H_u P H_u' + T_uu`` (m, m), ``H_u`` the rows ``idx`` of H."""
     ny, m = P.shape[0], idx.size
-    pick = picks(H, idx)
-    PHt = np.empty((ny, m))
+    PHt, Sn = np.empty((ny, m)), np.empty((m, m))
+    innovation_covariance_into(P, H, T, idx, picks(H, idx), PHt, Sn)
+    return PHt, Sn
+
+
+@numba.njit(cache=True)
+def innovation_covariance_into(
+    P: np.ndarray,
+    H: np.ndarray,
+    T: np.ndarray,
+    idx: np.ndarray,
+    pick: np.ndarray,
+    PHt: np.ndarray,
+    Sn: np.ndarray,
+) -> None:
+    """:func:`innovation_covariance` into ``PHt`` (ny, m) and ``Sn`` (m, m).
+
+    ``pick``: the rows' picks, :func:`picks`.
+    """
+    ny, m = P.shape[0], idx.size
     for k in range(m):
         row, c = idx[k], pick[k]
         for a in range(ny):
@@ -119,7 +148,6 @@ def innovation_covariance(
                 for b in range(ny):
                     acc += P[a, b] * H[row, b]
                 PHt[a, k] = acc
-    Sn = np.empty((m, m))
     for k in range(m):
         row, c = idx[k], pick[k]
         for col in range(m):
@@ -130,14 +158,20 @@ def innovation_covariance(
                 for a in range(ny):
                     acc += H[row, a] * PHt[a, col]
             Sn[k, col] = acc + T[row, idx[col]]
-    return PHt, Sn
 
 
 @numba.njit(cache=True)
 def cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
     """Lower Cholesky factor of a small symmetric matrix; False if not positive definite."""
+    L = np.empty_like(A)
+    return L, cholesky_into(A, L)
+
+
+@numba.njit(cache=True)
+def cholesky_into(A: np.ndarray, L: np.ndarray) -> bool:
+    """:func:`cholesky` of ``A`` (m, m) into ``L`` (m, m); False if not positive definite."""
     m = A.shape[0]
-    L = np.zeros((m, m))
+    L[:] = 0.0
     for k in range(m):
         for col in range(k + 1):
             acc = A[k, col]
@@ -145,11 +179,11 @@ def cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
                 acc -= L[k, t] * L[col, t]
             if col == k:
                 if not acc > 0.0:
-                    return L, False
+                    return False
                 L[k, k] = math.sqrt(acc)
             else:
                 L[k, col] = acc / L[col, col]
-    return L, True
+    return True
 
 
 @numba.njit(cache=True)
@@ -199,9 +233,30 @@ def joseph_step(
     rounding that keeps ``P+`` positive definite.
     """
     ny, m = y.shape[0], idx.size
-    pick = picks(H, idx)
-    Kt = np.empty((m, ny + 1))  # S^-1 [P H_u' | e_u]': K' and S^-1 e_u
-    for col in range(ny + 1):
+    work = (picks(H, idx), np.empty((m, ny + 1)), np.empty((ny, ny)), np.empty((ny, m)))
+    return joseph_step_into(y, P, H, T, e, idx, PHt, L, work)
+
+
+@numba.njit(cache=True)
+def joseph_step_into(
+    y: np.ndarray,
+    P: np.ndarray,
+    H: np.ndarray,
+    T: np.ndarray,
+    e: np.ndarray,
+    idx: np.ndarray,
+    PHt: np.ndarray,
+    L: np.ndarray,
+    work: tuple,
+) -> tuple[float, float]:
+    """:func:`joseph_step` with its scratch ``work`` (a bank of filters allocates it once).
+
+    ``work``: H's picks (m,) int (:func:`picks`), then ``K'`` beside ``S^-1
+    e_u`` (m, ny + 1), ``(I - K H_u) P`` (ny, ny) and the bracket (ny, m).
+    """
+    ny, m = y.shape[0], idx.size
+    pick, Kt, AP, M = work
+    for col in range(ny + 1):  # Kt = S^-1 [P H_u' | e_u]': K' and S^-1 e_u
         for k in range(m):
             acc = PHt[col, k] if col < ny else e[idx[k]]
             for t in range(k):
@@ -221,14 +276,14 @@ def joseph_step(
         for k in range(m):
             acc += PHt[a, k] * Kt[k, ny]
         y[a] = acc
-    AP = np.empty((ny, ny))  # (I - K H_u) P
+    # AP: (I - K H_u) P
     for a in range(ny):
         for b in range(ny):
             acc = P[a, b]
             for k in range(m):
                 acc -= Kt[k, a] * PHt[b, k]
             AP[a, b] = acc
-    M = np.empty((ny, m))  # K T_uu - A P H_u'
+    # M: K T_uu - A P H_u'
     for a in range(ny):
         for k in range(m):
             acc = 0.0

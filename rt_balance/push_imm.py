@@ -196,10 +196,11 @@ from rt_balance.estimator import (
     step_arguments,
 )
 from rt_balance.kalman import (
-    cholesky,
-    innovation_covariance,
-    joseph_step,
+    cholesky_into,
+    innovation_covariance_into,
+    joseph_step_into,
     onto_interval,
+    picks_into,
     predict_anchored,
 )
 from rt_balance.robot import (
@@ -818,11 +819,13 @@ def _innovations_kernel(
     diag = np.empty((n, m))
     nis = np.empty(n)
     w = np.empty(m)
+    pick, Sn = np.empty(m, dtype=np.int64), np.empty((m, m))
     for j in range(n):
-        PHt[j], Sn = innovation_covariance(Ps[j], H[j], Ts[j], idx)
+        picks_into(H[j], idx, pick)
+        innovation_covariance_into(Ps[j], H[j], Ts[j], idx, pick, PHt[j], Sn)
         for k in range(m):
             diag[j, k] = Sn[k, k]
-        Ls[j], ok = cholesky(Sn)
+        ok = cholesky_into(Sn, Ls[j])
         nis[j] = math.inf
         if ok:
             acc = 0.0
@@ -896,14 +899,24 @@ def _update_kernel(
     if an innovation covariance is not positive definite; 0 with no
     component).
     """
-    n = ys.shape[0]
+    n, ny, m = ys.shape[0], ys.shape[1], idx.size
     loglik = np.zeros(n)
     nis_out = 0.0
+    pick, Kt, AP, M = (
+        np.empty(m, np.int64),
+        np.empty((m, ny + 1)),
+        np.empty((ny, ny)),
+        np.empty((ny, m)),
+    )
+    work = (pick, Kt, AP, M)  # the Joseph updates' scratch, shared by the modes
     for j in range(n):
         if idx.size:
             if not math.isfinite(nis[j]):
                 return math.nan
-            nis_j, logdet = joseph_step(ys[j], Ps[j], H[j], Ts[j], e[j], idx, PHt[j], Ls[j])
+            picks_into(H[j], idx, pick)
+            nis_j, logdet = joseph_step_into(
+                ys[j], Ps[j], H[j], Ts[j], e[j], idx, PHt[j], Ls[j], work
+            )
             loglik[j] = -0.5 * (nis_j + logdet)
             nis_out += c[j] * nis_j
         else:
