@@ -803,7 +803,7 @@ def _propagate_kernel(
 @numba.njit(cache=True)
 def _innovations_kernel(
     Ps: np.ndarray, H: np.ndarray, Ts: np.ndarray, e: np.ndarray, idx: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each mode's innovation terms on the components ``idx`` (m of them).
 
     From the modes' ``Ps`` (n, ny, ny), ``H`` (n, nz, ny), noises ``Ts`` (n,
@@ -811,7 +811,8 @@ def _innovations_kernel(
     factors ``L`` (n, m, m) of ``S = H_u P H_u' + T_uu``, the diagonals of
     ``S`` (n, m) and the normalised innovations squared ``e_u' S^-1 e_u``
     (n,), ``inf`` for a mode whose ``S`` is not positive definite (or whose
-    NIS is not finite).
+    NIS is not finite); last, the picks (n, m) of each mode's ``H`` on
+    ``idx`` (:func:`rt_balance.kalman.picks`), for its update.
     """
     n, ny, m = Ps.shape[0], Ps.shape[1], idx.size
     PHt = np.empty((n, ny, m))
@@ -819,10 +820,10 @@ def _innovations_kernel(
     diag = np.empty((n, m))
     nis = np.empty(n)
     w = np.empty(m)
-    pick, Sn = np.empty(m, dtype=np.int64), np.empty((m, m))
+    pick, Sn = np.empty((n, m), dtype=np.int64), np.empty((m, m))
     for j in range(n):
-        picks_into(H[j], idx, pick)
-        innovation_covariance_into(Ps[j], H[j], Ts[j], idx, pick, PHt[j], Sn)
+        picks_into(H[j], idx, pick[j])
+        innovation_covariance_into(Ps[j], H[j], Ts[j], idx, pick[j], PHt[j], Sn)
         for k in range(m):
             diag[j, k] = Sn[k, k]
         ok = cholesky_into(Sn, Ls[j])
@@ -837,7 +838,7 @@ def _innovations_kernel(
                 acc += w[k] * w[k]
             if math.isfinite(acc):
                 nis[j] = acc
-    return PHt, Ls, diag, nis
+    return PHt, Ls, diag, nis, pick
 
 
 @numba.njit(cache=True)
@@ -878,6 +879,7 @@ def _update_kernel(
     PHt: np.ndarray,
     Ls: np.ndarray,
     nis: np.ndarray,
+    picks: np.ndarray,
     c: np.ndarray,
     r_max: float,
     mode_floor: float,
@@ -889,7 +891,7 @@ def _update_kernel(
     In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny): the Joseph form
     ``(I - K H) P (I - K H)' + K T K'`` (``T = Ts[j]`` (nz, nz), the mode's
     measurement noise), symmetrised, from the modes' innovation terms on
-    ``idx`` (``PHt``, ``Ls``, ``nis``: :func:`_innovations_kernel`); ``r`` projected onto
+    ``idx`` (``PHt``, ``Ls``, ``nis``, ``picks``: :func:`_innovations_kernel`); ``r`` projected onto
     ``[0, r_max]`` along each covariance (the estimate projection of
     constrained Kalman filtering, as the EKF's). The mode probabilities ``mu``
     (n,) come from ``c`` and the innovations' likelihoods raised to the
@@ -902,18 +904,12 @@ def _update_kernel(
     n, ny, m = ys.shape[0], ys.shape[1], idx.size
     loglik = np.zeros(n)
     nis_out = 0.0
-    pick, Kt, AP, M = (
-        np.empty(m, np.int64),
-        np.empty((m, ny + 1)),
-        np.empty((ny, ny)),
-        np.empty((ny, m)),
-    )
-    work = (pick, Kt, AP, M)  # the Joseph updates' scratch, shared by the modes
+    Kt, AP, M = np.empty((m, ny + 1)), np.empty((ny, ny)), np.empty((ny, m))  # shared scratch
     for j in range(n):
         if idx.size:
             if not math.isfinite(nis[j]):
                 return math.nan
-            picks_into(H[j], idx, pick)
+            work = (picks[j], Kt, AP, M)
             nis_j, logdet = joseph_step_into(
                 ys[j], Ps[j], H[j], Ts[j], e[j], idx, PHt[j], Ls[j], work
             )
@@ -1049,7 +1045,7 @@ def _update_all_kernel(
         if usable[nz - 1]:
             e[j, nz - 1] -= ys[j, nx]  # f_z's offset
     idx = np.flatnonzero(usable)
-    PHt, Ls, diag, nis_modes = _innovations_kernel(Ps, H, Ts, e, idx)
+    PHt, Ls, diag, nis_modes, picks = _innovations_kernel(Ps, H, Ts, e, idx)
     best = nis_modes.min() if idx.size else 0.0
     gated_mask = _gate_kernel(c, diag, e, idx, gate1)
     first_gated = 0
@@ -1058,7 +1054,7 @@ def _update_all_kernel(
     if best > onset or first_gated:
         for j in range(n):
             Ps[j, ip, ip] += onset_var
-        PHt, Ls, diag, nis_modes = _innovations_kernel(Ps, H, Ts, e, idx)
+        PHt, Ls, diag, nis_modes, picks = _innovations_kernel(Ps, H, Ts, e, idx)
         gated_mask = _gate_kernel(c, diag, e, idx, gate1)
     gated = 0
     for i in range(nz):
@@ -1067,12 +1063,12 @@ def _update_all_kernel(
         gated += gated_mask[i]
     if gated:
         idx = np.flatnonzero(used)
-        PHt, Ls, diag, nis_modes = _innovations_kernel(Ps, H, Ts, e, idx)
+        PHt, Ls, diag, nis_modes, picks = _innovations_kernel(Ps, H, Ts, e, idx)
     # At an onset the likelihoods rank the modes by how far their vague push
     # prior spreads (the largest df/dp wins), not by the location: they wait.
     locate_now = math.inf if best > onset or first_gated else locate**2
     nis = _update_kernel(
-        ys, Ps, H, Ts, e, idx, PHt, Ls, nis_modes, c, r_max, mode_floor, locate_now, mu
+        ys, Ps, H, Ts, e, idx, PHt, Ls, nis_modes, picks, c, r_max, mode_floor, locate_now, mu
     )
     none = (math.nan, math.nan)
     if not math.isfinite(nis):
