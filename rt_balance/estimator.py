@@ -63,7 +63,7 @@ from rt_balance.kalman import (
     innovation_covariance,
     joseph_update,
     onto_interval,
-    predict_anchored,
+    predict_anchored_into,
 )
 from rt_balance.robot import Robot
 
@@ -734,7 +734,7 @@ def _predict_kernel(
         y[i] = x_next[i]
     # The pseudo-measurement r = r_prior, weaker as the push grows.
     var = r_var * (1.0 + (y[nx] / r_prior_push) ** 2)
-    P[:, :] = predict_anchored(F[:nx], P, S, y, r_prior, var)
+    predict_anchored_into(F[:nx], P, S, y, r_prior, var, np.empty((nx, y.size)), np.empty(y.size))
 
 
 @numba.njit(cache=True)

@@ -31,33 +31,41 @@ __all__ = [
     "onto_interval",
     "picks",
     "picks_into",
-    "predict_anchored",
+    "predict_anchored_into",
 ]
 
 
 @numba.njit(cache=True)
-def predict_anchored(
-    F: np.ndarray, P: np.ndarray, S: np.ndarray, y: np.ndarray, target: float, var: float
-) -> np.ndarray:
-    """``F P F' + S`` (eq. 16), then a scalar pseudo-measurement of ``y[-1]``.
+def predict_anchored_into(
+    F: np.ndarray,
+    P: np.ndarray,
+    S: np.ndarray,
+    y: np.ndarray,
+    target: float,
+    var: float,
+    FP: np.ndarray,
+    row: np.ndarray,
+) -> None:
+    """``P <- F P F' + S`` (eq. 16), then a scalar pseudo-measurement of ``y[-1]``, in place.
 
     ``F`` (k, ny) holds the first k rows of the transition; the other ny - k
     rows are the identity's (the random walks of the push and its location,
     and the other constant states), which the products skip. The
     pseudo-measurement ``y[-1] = target`` of variance ``var`` moves ``y``
     (ny,) in place; its Joseph form reduces exactly to ``P - P_r P_r' / (P_rr +
-    var)`` with ``P_r`` the last row. Returns the new (ny, ny) covariance.
+    var)`` with ``P_r`` the last row. ``FP`` (k, ny) and ``row`` (ny,) are
+    the caller's scratch. (``F P`` is made before ``P`` is written, and the
+    new upper triangle reads only ``FP`` and the old upper triangle, which
+    the mirrored lower writes leave alone.)
     """
     k, ny = F.shape
     last = ny - 1
-    FP = np.empty((k, ny))
     for a in range(k):
         for b in range(ny):
             acc = 0.0
             for t in range(ny):
                 acc += F[a, t] * P[t, b]
             FP[a, b] = acc
-    Pn = np.empty((ny, ny))
     for a in range(ny):
         for b in range(a, ny):  # symmetric: the upper triangle, mirrored
             if a >= k:
@@ -68,17 +76,16 @@ def predict_anchored(
                 acc = 0.0
                 for t in range(ny):
                     acc += FP[a, t] * F[b, t]
-            Pn[a, b] = acc + S[a, b]
-            Pn[b, a] = Pn[a, b]
-    s = Pn[last, last] + var
+            P[a, b] = acc + S[a, b]
+            P[b, a] = P[a, b]
+    s = P[last, last] + var
     gain = (target - y[last]) / s
-    pr = Pn[last, :].copy()
+    row[:] = P[last, :]
     for a in range(ny):
-        y[a] += pr[a] * gain
+        y[a] += row[a] * gain
         for b in range(a, ny):
-            Pn[a, b] -= pr[a] * pr[b] / s
-            Pn[b, a] = Pn[a, b]
-    return Pn
+            P[a, b] -= row[a] * row[b] / s
+            P[b, a] = P[a, b]
 
 
 @numba.njit(cache=True)

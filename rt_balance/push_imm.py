@@ -201,7 +201,7 @@ from rt_balance.kalman import (
     joseph_step_into,
     onto_interval,
     picks_into,
-    predict_anchored,
+    predict_anchored_into,
 )
 from rt_balance.robot import (
     INTEGRATORS,
@@ -434,8 +434,9 @@ class PushImm:
         s, ys, Ps, p, r, c = self.settings, self._ys, self._Ps, self._p, self._r, self._c
         self._mix_args = (self._screen.state, self._usable, self._pi, self.r_max, self._terms)
         self._mix_args += (self._ys_prev, self._Ps_prev, c, p, r, self._mu, ys, Ps)
-        rk4 = self._integrator == "rk4"
-        self._propagate_args = (self._steps, self._integrator == "taylor", not rk4)
+        # The integrator as its index in INTEGRATORS (a bool argument costs a
+        # compiled call from Python twice what an int does).
+        self._propagate_args = (self._steps, INTEGRATORS.index(self._integrator))
         self._propagate_args += (self._x_next, self._step_jac, self._F, self._S, self.locations)
         self._propagate_args += (self._anchor_var, self.r_max, self._terms, ys, Ps, p, r)
         self._update_args = (self._forces, p, self._force, self._force_jac, self._Hs, self._T)
@@ -755,8 +756,7 @@ def _push_arguments(ys: np.ndarray, r_max: float, p: np.ndarray, r: np.ndarray) 
 @numba.njit(cache=True)
 def _propagate_kernel(
     steps: tuple,
-    taylor: bool,
-    step: bool,
+    integrator: int,
     x_next: np.ndarray,
     jac: np.ndarray,
     F: np.ndarray,
@@ -775,19 +775,22 @@ def _propagate_kernel(
 
     In place on ``ys`` (n, ny) and ``Ps`` (n, ny, ny), from the robot's
     ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2) ``[fx | fu | fp |
-    fr]``, which fill ``F`` (n, ny, ny) of eq. (13). With ``step`` they are
-    first made here from the bank's ABA derivatives at the modes (``steps``:
-    :attr:`PushImm._steps`, as :func:`rt_balance.robot._bank_step_kernel`
-    takes them; the Taylor step if ``taylor``, else Euler's); without, they
-    are RK4's, made before. The anchored modes' pushes and clamped locations go to ``p``,
-    ``r`` (n,) and the modes into the robot's bank, as in :func:`_mix_kernel`.
+    fr]``, which fill ``F`` (n, ny, ny) of eq. (13). Unless the
+    ``integrator`` (its index in :data:`rt_balance.robot.INTEGRATORS`) is
+    RK4's, whose step is made before, they are first made here from the
+    bank's ABA derivatives at the modes (``steps``: :attr:`PushImm._steps`,
+    as :func:`rt_balance.robot._bank_step_kernel` takes them; the Taylor step
+    or Euler's). The anchored modes' pushes and clamped locations go to
+    ``p``, ``r`` (n,) and the modes into the robot's bank, as in
+    :func:`_mix_kernel`.
     """
-    if step:
+    if integrator != 2:  # not RK4
         ddq, a_q, a_v, minv, w, h, jac_a = steps
         xs = ys[:, : x_next.shape[1]]
-        _bank_step_kernel(xs, ddq, a_q, a_v, minv, w, h, jac_a, x_next, jac, taylor)
+        _bank_step_kernel(xs, ddq, a_q, a_v, minv, w, h, jac_a, x_next, jac, integrator == 1)
     n, nx = x_next.shape
     width, nm = jac.shape[2], F.shape[1]
+    FP, row = np.empty((nx, nm)), np.empty(nm)  # predict_anchored_into's scratch
     for j in range(n):
         for a in range(nx):
             for b in range(nx):
@@ -795,7 +798,7 @@ def _propagate_kernel(
             F[j, a, nm - 2] = jac[j, a, width - 2]
             F[j, a, nm - 1] = jac[j, a, width - 1]
             ys[j, a] = x_next[j, a]
-        Ps[j] = predict_anchored(F[j, :nx], Ps[j], S, ys[j], locations[j], anchor_var)
+        predict_anchored_into(F[j, :nx], Ps[j], S, ys[j], locations[j], anchor_var, FP, row)
     _push_arguments(ys, r_max, p, r)
     return _bank_points(ys, u, p, r, terms)
 

@@ -1200,53 +1200,67 @@ def _check_chain(model: pin.Model, where: str) -> None:
 
 
 @numba.njit(cache=True)
-def _chain_points(
-    q: np.ndarray, r: float, chain: np.ndarray, k: int
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Joints ``o_0..o_k`` and the push point ``c = o_{k+1}``: x and z (k + 2,) [m], cos phi_k.
+def _chain_points_into(
+    q: np.ndarray, r: float, chain: np.ndarray, k: int, ox: np.ndarray, oz: np.ndarray
+) -> tuple[float, float, float]:
+    """Joints ``o_0..o_k`` (x, z) [m] into ``ox``, ``oz``; returns ``c = o_{k+1}`` and cos phi_k.
 
     ``chain`` (2 + nq,): the first joint's (x, z) [m], then the links' lengths
-    [m]; ``k``: the pushed link, pushed ``r`` [m] above its joint.
+    [m]; ``k``: the pushed link, pushed ``r`` [m] above its joint. ``ox``,
+    ``oz`` may be any writable (k + 1,) views, such as columns of the caller's outputs.
     """
-    ox, oz = np.empty(k + 2), np.empty(k + 2)
-    ox[0], oz[0] = chain[0], chain[1]
+    x, z = chain[0], chain[1]
     phi, c = 0.0, 1.0
     for j in range(k + 1):
+        ox[j], oz[j] = x, z
         phi += q[j]
         c = math.cos(phi)
         length = chain[2 + j] if j < k else r
-        ox[j + 1] = ox[j] - length * math.sin(phi)
-        oz[j + 1] = oz[j] + length * c
-    return ox, oz, c
+        x -= length * math.sin(phi)
+        z += length * c
+    return x, z, c
 
 
 @numba.njit(cache=True)
 def _push_kernel(
     q: np.ndarray, p: float, r: float, chain: np.ndarray, k: int, tau: np.ndarray, w: np.ndarray
 ) -> None:
-    """Fill ``tau`` (nq,) and ``w`` (nq, nq + 2) of :meth:`Robot._push_terms`."""
+    """Fill ``tau`` (nq,) and ``w`` (nq, nq + 2) of :meth:`Robot._push_terms`.
+
+    ``tau_i = p (o_iz - c_z)``, ``w_ij = p (o_mx - c_x)`` with ``m = max(i, j)``
+    (both up to ``k``), ``w_i,nq = o_iz - c_z``, ``w_i,nq+1 = -p cos phi_k``.
+    The joints are first written into ``tau`` and ``w``'s column nq, which
+    they then give way to (no arrays made: this runs for every filter mode
+    and trajectory knot).
+    """
     n = q.shape[0]
-    ox, oz, c = _chain_points(q, r, chain, k)
     tau[:] = 0.0
     w[:, :] = 0.0
-    for i in range(k + 1):
-        jx = oz[i] - oz[k + 1]
-        tau[i] = p * jx
-        w[i, n] = jx
-        w[i, n + 1] = -p * c
-        for j in range(k + 1):
-            w[i, j] = p * (ox[max(i, j)] - ox[k + 1])
+    cx, cz, c = _chain_points_into(q, r, chain, k, w[: k + 1, n], tau[: k + 1])
+    for m in range(k + 1):
+        jx = tau[m] - cz
+        lever = p * (w[m, n] - cx)
+        tau[m] = p * jx
+        w[m, n] = jx
+        w[m, n + 1] = -p * c
+        for i in range(m + 1):  # the entries whose larger index is m
+            w[i, m] = lever
+            w[m, i] = lever
 
 
 @numba.njit(cache=True)
 def _push_torque_kernel(
     q: np.ndarray, p: float, r: float, chain: np.ndarray, k: int, tau: np.ndarray
 ) -> None:
-    """Fill ``tau`` (nq,) with the push's ``J_c^T F`` alone, ``tau_i = p (o_iz - c_z)``."""
-    _, oz, _ = _chain_points(q, r, chain, k)
+    """Fill ``tau`` (nq,) with the push's ``J_c^T F`` alone, ``tau_i = p (o_iz - c_z)``.
+
+    The joints' heights are first written into ``tau`` (their x into a
+    scratch of k + 1; RK4's stages call this for every point).
+    """
     tau[:] = 0.0
-    for i in range(k + 1):
-        tau[i] = p * (oz[i] - oz[k + 1])
+    _, cz, _ = _chain_points_into(q, r, chain, k, np.empty(k + 1), tau[: k + 1])
+    for m in range(k + 1):
+        tau[m] = p * (tau[m] - cz)
 
 
 @numba.njit(cache=True)

@@ -8,7 +8,7 @@ from rt_balance.kalman import (
     innovation_covariance,
     joseph_update,
     picks,
-    predict_anchored,
+    predict_anchored_into,
 )
 
 
@@ -64,8 +64,8 @@ def test_predict_anchored_is_eq_16_then_the_scalar_anchor():
     F[:k] = rng.standard_normal((k, ny))
     y = rng.standard_normal(ny)
     target, var = 0.4, 0.02
-    moved = y.copy()
-    P_new = predict_anchored(F[:k], P, S, moved, target, var)
+    moved, P_new = y.copy(), P.copy()
+    predict_anchored_into(F[:k], P_new, S, moved, target, var, np.empty((k, ny)), np.empty(ny))
     Pp = F @ P @ F.T + S
     k = Pp[:, -1] / (Pp[-1, -1] + var)
     np.testing.assert_allclose(moved, y + k * (target - y[-1]), rtol=1e-12, atol=1e-12)
