@@ -54,7 +54,17 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   0.01 rad/s). The force rows get a linearisation allowance of 0.1 N. With
   0.05 N the library controller lost the 50 N head pulse on 4 of 14 seeds and
   the 55 N head push on 2 of 6; with 0.1 N both hold on every seed (0.2 N
-  loses the 60 N push).
+  loses the 60 N push). On a model whose fastest mode is fast (the
+  integrator's criterion, ``omega T > taylor_below``: the three-link human)
+  the default is 0.3 N. There ``f_z``'s innovations in closed loop are about
+  three times the paper's robot's (0.11 N rms under a 10 N head push,
+  against 0.04 N under 30 N), and with 0.1 N the estimate of the
+  hip drifted over seconds (to 7 sigma in angle and 13 in velocity before a
+  fall at 3 s under a 10 N head push, seed 0). With its default library the
+  library controller held 60 of 84 five-second runs with 0.1 N and 71 with
+  0.3 N (head pushes of 5, 10, 20, 30, -10 and -20 N and 20 N at 0.4 m, seeds
+  0-11; 0.2 and 0.5 N: 68 in 3 s runs), and the largest head push it holds
+  on seed 0 rose from 4.7 to 25 N.
 * The force rows are second-order in the angles (the second-order filter of
   Gelb's *Applied Optimal Estimation*, ch. 6, on the angle block): each mode
   predicts the force as ``f(y) + tr(C_i P_qq) / 2`` and adds
@@ -213,6 +223,9 @@ from rt_balance.robot import (
 
 __all__ = ["PushImm", "PushImmSettings"]
 
+_SLOW_ALLOWANCE, _STIFF_ALLOWANCE = 0.1, 0.3
+"""The force rows' allowance [N] by default on a model whose fastest mode is slow, and fast."""
+
 logger = logging.getLogger(__name__)
 
 
@@ -241,7 +254,11 @@ class PushImmSettings:
             (the paper's 0.01).
         angle_noise: Measurement noise of the angles [rad] (the paper's 0.01).
         force_noise: Measurement noise of the ankle force [N] (the paper's 0.01).
-        force_model_std: Linearisation allowance added to the force rows [N].
+        force_model_std: Linearisation allowance added to the force rows [N], or
+            None: the model's, 0.1 N where the integrator ``"auto"`` takes the
+            Taylor step (``omega T <= taylor_below``: the paper's robot) and
+            0.3 N where it takes RK4 (the three-link human); see the module
+            docstring.
         force_bias_std: Standard deviation [N] of ``P0``'s offset of ``f_z`` (the
             sensor's offset and the model's weight error, which a standing robot
             cannot tell apart; module docstring).
@@ -277,7 +294,7 @@ class PushImmSettings:
     location_std: float = 0.01
     angle_noise: float = 0.01
     force_noise: float = 0.01
-    force_model_std: float = 0.1
+    force_model_std: float | None = None
     force_bias_std: float = 5.0
     force_bias_walk: float = 0.001
     angle_curvature: bool = True
@@ -324,8 +341,8 @@ class PushImmSettings:
             )
         if not self.taylor_below >= 0.0:
             raise ValueError("PushImmSettings: taylor_below must be >= 0.")
-        if self.force_model_std < 0.0:
-            raise ValueError("PushImmSettings: force_model_std must be >= 0.")
+        if self.force_model_std is not None and not self.force_model_std >= 0.0:
+            raise ValueError("PushImmSettings: force_model_std must be >= 0 or None.")
 
 
 class PushImm:
@@ -347,9 +364,9 @@ class PushImm:
         self.nq, self.nx, self.ny, self.nz = nq, nx, nx + 2, nq + 2
         self.nm = nx + 3  # a mode's state (x, b, p, r)
         self.r_max = float(robot.lengths[robot.push_link])
+        slow = robot.fastest_mode() * robot.T <= s.taylor_below
         self._integrator = s.integrator
         if s.integrator == "auto":
-            slow = robot.fastest_mode() * robot.T <= s.taylor_below
             self._integrator = "taylor" if slow else "rk4"
         n = s.locations
         self.locations = np.array([self.r_max]) if n == 1 else np.linspace(0.0, self.r_max, n)
@@ -365,7 +382,11 @@ class PushImm:
                 )
             )
         )
-        force_var = s.force_noise**2 + s.force_model_std**2
+        allowance = s.force_model_std
+        if allowance is None:
+            allowance = _SLOW_ALLOWANCE if slow else _STIFF_ALLOWANCE
+        self._force_model_std = float(allowance)
+        force_var = s.force_noise**2 + allowance**2
         self._T = np.diag(np.concatenate((np.full(nq, s.angle_noise**2), [force_var] * 2)))
         # The force's curvature in the angles (2, nq, nq), at the unpushed equilibrium.
         self._curvature = np.zeros((2, nq, nq))
@@ -489,6 +510,11 @@ class PushImm:
     def integrator(self) -> str:
         """The prediction's integrator, ``"auto"`` resolved (:class:`PushImmSettings`)."""
         return self._integrator
+
+    @property
+    def force_model_std(self) -> float:
+        """The force rows' linearisation allowance [N], the settings' ``None`` resolved."""
+        return self._force_model_std
 
     @property
     def S(self) -> np.ndarray:

@@ -658,9 +658,29 @@ def test_auto_integrator_follows_the_stances_fastest_mode():
         assert PushImm(robot, PushImmSettings(integrator="rk4")).integrator == "rk4"
     assert ROBOT.fastest_mode() * ROBOT.T < 0.1 < three.fastest_mode() * three.T
     imm = PushImm(ROBOT)
-    for name in ("integrator", "S", "T"):  # fixed at construction: the kernels hold them
+    for name in ("integrator", "S", "T", "force_model_std"):  # fixed: the kernels hold them
         with pytest.raises(AttributeError):
             setattr(imm, name, getattr(imm, name))
+
+
+def test_the_force_allowance_follows_the_stances_fastest_mode():
+    """By default the force rows' allowance is 0.1 N on the paper's robot (slow
+    fastest mode) and 0.3 N on the three-link human (fast, its knee), as the
+    noise of those rows; a value given is kept, whatever the model.
+    """
+    from rt_balance.push_imm import PushImm, PushImmSettings
+
+    three = rb.Robot.from_urdf(bundled_urdf("three_link_human"))
+    for robot, want in ((ROBOT, 0.1), (three, 0.3)):
+        imm = PushImm(robot)
+        assert imm.force_model_std == want
+        nq = robot.nq
+        np.testing.assert_allclose(np.diag(imm.T)[nq:], 0.01**2 + want**2, rtol=1e-12)
+        assert PushImm(robot, PushImmSettings(force_model_std=0.2)).force_model_std == 0.2
+    with pytest.raises(ValueError, match="force_model_std"):
+        PushImmSettings(force_model_std=-0.1)
+    with pytest.raises(ValueError, match="force_model_std"):
+        PushImmSettings(force_model_std=math.nan)
 
 
 def test_an_unknown_integrator_is_one_clear_error():

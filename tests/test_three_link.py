@@ -155,13 +155,16 @@ def test_library_controller_stands_under_small_head_pushes(
 ) -> None:
     """The three-link controller with its default IMM stands under 5 and 10 N head pushes.
 
-    13 of these 16 runs held (seeds 0-7; 15 of the next 16 seeds). When the
-    IMM's angle-curvature terms came in (a bent knee drops the centre of mass
-    with an acceleration quadratic in the bend, 1e4 N/rad^2 in f_z, which the
-    first-order filter read as motion) they held 14 against 10 without them;
-    on this short-horizon library they now hold 13 either way (their effect
-    shows on the default library: module docstring of rt_balance/push_imm.py).
-    This test caught a re-initialisation that took a NaN offset of f_z (12).
+    All 16 of these runs hold (seeds 0-7, and 16 of the next 16 seeds); the
+    bound leaves one run to rounding on another machine. With the force rows'
+    allowance of the paper's robot (0.1 N instead of the three-link human's
+    0.3 N) 13 and 15 held. When the IMM's angle-curvature terms came in (a
+    bent knee drops the centre of mass with an acceleration quadratic in the
+    bend, 1e4 N/rad^2 in f_z, which the first-order filter read as motion)
+    they held 14 against 10 without them; on this short-horizon library they
+    then held 13 either way (their effect shows on the default library:
+    module docstring of rt_balance/push_imm.py). This test caught a
+    re-initialisation that took a NaN offset of f_z (12 then).
     """
     from rt_balance.controllers import BalanceController
     from rt_balance.experiments import simulate
@@ -173,4 +176,4 @@ def test_library_controller_stands_under_small_head_pushes(
             controller = BalanceController(robot, small_library)
             trace = simulate(robot, controller, PushProfile.constant(p, robot.head), 5.0, seed=seed)
             held += trace.fell is None
-    assert held >= 13, held
+    assert held >= 15, held
