@@ -64,7 +64,7 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   library controller held 60 of 84 five-second runs with 0.1 N and 71 with
   0.3 N (head pushes of 5, 10, 20, 30, -10 and -20 N and 20 N at 0.4 m, seeds
   0-11; 0.2 and 0.5 N: 68 in 3 s runs), and the largest head push it holds
-  on seed 0 rose from 4.7 to 25 N.
+  on seed 0 rose from 4.4 to 26.6 N (``rt-balance reproduce``).
 * The force rows are second-order in the angles (the second-order filter of
   Gelb's *Applied Optimal Estimation*, ch. 6, on the angle block): each mode
   predicts the force as ``f(y) + tr(C_i P_qq) / 2`` and adds
@@ -116,13 +116,14 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   as before), and an ``f_x`` reading 2 N high under it holds 7 of seeds 0-9
   (9 before). The price on the nominal robot: 134 of 160 runs held instead
   of 140 (the runs of the curvature's bullet above; a change of 0.0001 N to
-  the force allowance alone gives 138-139), three-link human 61 of 84 instead
-  of 63 in those 3 s runs, but in 5 s runs at 7 and 13 N (seeds 0-5) 6 of 12
-  instead of 10: its estimate of the knee leans on ``f_z`` at the 0.01 N
-  level, and the offset's uncertainty (0.03 N after 0.5 s, 0.013 N after
-  2 s) takes some of that (a prior of 0.02 N gave 9 of 12, but covers no
-  weight error). The report's three-link row shows it (4.4 N held with the
-  IMM on seed 0, 18.5 N before).
+  the force allowance alone gives 138-139). On the three-link human, with
+  the paper's robot's allowance of 0.1 N, 61 of 84 instead of 63 in those
+  3 s runs, but in 5 s runs at 7 and 13 N (seeds 0-5) 6 of 12 instead of
+  10, and the largest head push held on seed 0 fell from 18.5 to 4.4 N; with
+  its own 0.3 N (the allowance's bullet above) 12 of 12 and 26.6 N, and
+  standing and under a 20 N head push it holds every case of the report's
+  robot that is not its model (seeds 0-2) but 2 % of mass under 20 N (1 of
+  3).
 * Onset (manoeuvre) detection: when even the best mode's normalised innovation
   squared exceeds the ``onset_probability`` chi-square quantile, or a
   component would fail the gate, the update is redone with the push variance
