@@ -490,6 +490,9 @@ class OptimalController(_Base):
         robot: The model.
         horizon: Knots of each solve (T each).
         tolerance: ``(dp [N], dr [m])`` a push change must exceed to trigger a new solve.
+        cop_margin: Margin [m] the solutions keep between the centre of pressure and
+            the sole's edges (None: :func:`rt_balance.trajopt.optimal.optimal_trajectory`'s).
+        angle_margin: Margin [rad] they keep from the joint limits (None: its).
         qp: The torque QP.
     """
 
@@ -501,11 +504,15 @@ class OptimalController(_Base):
         *,
         horizon: int = 300,
         tolerance: tuple[float, float] = (0.5, 0.01),
+        cop_margin: float | None = None,
+        angle_margin: float | None = None,
         qp: TorqueQP | None = None,
     ) -> None:
         from rt_balance.trajopt.optimal import optimal_trajectory
 
         self._solve = optimal_trajectory
+        margins = {"cop_margin": cop_margin, "angle_margin": angle_margin}
+        self._margins = {name: value for name, value in margins.items() if value is not None}
         self.horizon = int(horizon)
         self.tolerance = tolerance
         self.solves = 0
@@ -527,7 +534,12 @@ class OptimalController(_Base):
             or (p_hat != 0.0 and abs(r_hat - old[1]) > self.tolerance[1])
         ):
             plan = self._solve(
-                self.robot, x_hat, (p_hat, r_hat), self.horizon, warm_start=self._plan
+                self.robot,
+                x_hat,
+                (p_hat, r_hat),
+                self.horizon,
+                warm_start=self._plan,
+                **self._margins,
             )
             self.solves += 1
             if not np.all(np.isfinite(plan.us)) or not np.all(np.isfinite(plan.K)):

@@ -139,7 +139,13 @@ class ExperimentConfig:
     hold_duration: float = 5.0
     limit_tol: float = 0.5
     bisection_tol: float = 0.5
-    limit_controllers: tuple[str, ...] = ("lqr_truth", "lqr_ekf", "library_truth", "library_ekf")
+    limit_controllers: tuple[str, ...] = (
+        "lqr_truth",
+        "lqr_ekf",
+        "library_truth",
+        "library_ekf",
+        "optimal_truth",
+    )
     compute_limits: bool = True
     seed: int = 0
     frame_period: float = 0.3
@@ -845,7 +851,12 @@ def reproduce(
             }
         with stages.stage("limits: largest constant head push held, both directions"):
             results["limits"] = _limits(
-                robot, library, cfg, limits, targets, BalanceController, LqrGainScheduling
+                robot,
+                library,
+                cfg,
+                limits,
+                targets,
+                (BalanceController, LqrGainScheduling, OptimalController),
             )
         with stages.stage("fig17: library against optimal at r = 0.353 m"):
             results["fig17"] = _fig17(
@@ -894,16 +905,26 @@ def _limits(
     cfg: ExperimentConfig,
     limits: _Limits,
     targets: _Targets,
-    balance: Any,
-    lqr_gs: Any,
+    controllers: tuple[Any, Any, Any],
 ) -> dict[str, Any]:
-    """Largest constant head push held by each controller, forward and backward."""
+    """Largest constant head push held by each controller, forward and backward.
+
+    ``controllers``: the library controller's, LQR gain scheduling's and the
+    optimal controller's classes. The optimal controller (``optimal_truth``:
+    the optimal trajectory for the true push from the true state, followed
+    with its gains) keeps the library's execution margins, so that it stands
+    for the best the library could be on the simulated robot.
+    """
+    balance, lqr_gs, optimal = controllers
+    build = library.settings.get("build", {})
+    margins = {"cop_margin": build.get("cop_margin"), "angle_margin": build.get("angle_margin")}
     out: dict[str, Any] = {"r": robot.head, "hold_duration": cfg.hold_duration}
     makers = {
         "lqr_truth": lambda: lqr_gs(robot, use_truth=True),
         "lqr_ekf": lambda: lqr_gs(robot, use_truth=False),
         "library_truth": lambda: balance(robot, library, use_truth=True),
         "library_ekf": lambda: balance(robot, library, use_truth=False),
+        "optimal_truth": lambda: optimal(robot, horizon=cfg.horizon, **margins),
     }
     for direction, sign in (("forward", 1), ("backward", -1)):
         bound = limits.get(robot.head, sign)
@@ -1317,7 +1338,11 @@ def _markdown(results: dict[str, Any]) -> str:
         f"Constant push at the head (r = {lim['r']:.3f} m), held when the robot stands for "
         f"{lim['hold_duration']:g} s; found by bisection to {results['config']['limit_tol']:g} N. "
         "The bisection limit is the largest push from which any controller can recover "
-        "(trajectory optimisation on the model).",
+        "(trajectory optimisation on the model). The optimal controller follows the "
+        "optimum itself, planned on that model (the semi-implicit Euler step of 10 ms) "
+        "from the true state for the true push, on the simulated robot (RK4 at 1 kHz): "
+        "what it holds measures how much of the bisection limit survives the "
+        "difference between the two.",
         "",
         "| controller | forward held [N] | forward falls at [N] | backward held [N] | "
         "backward falls at [N] | forward / limit | backward / limit |",
@@ -1332,6 +1357,7 @@ def _markdown(results: dict[str, Any]) -> str:
         ("lqr_ekf", "LQR gain scheduling, estimator"),
         ("library_truth", "library controller, true state"),
         ("library_ekf", "library controller, estimator"),
+        ("optimal_truth", "optimal controller, true state (the library's margins)"),
     ):
         if name not in fwd:
             continue
@@ -1352,6 +1378,7 @@ def _markdown(results: dict[str, Any]) -> str:
             ("lqr_ekf", "LQR, estimator"),
             ("library_truth", "library, true state"),
             ("library_ekf", "library, estimator"),
+            ("optimal_truth", "optimal, true state"),
         )
         if name in entry and entry["bisection"] is not None and entry[name] > entry["bisection"]
     ]

@@ -252,6 +252,23 @@ def test_optimal_controller_follows_its_plan_and_solves_again_on_a_push_change()
     assert np.allclose(calls[1][0], ctrl.last.x_bar)
 
 
+def test_optimal_controller_plans_with_the_margins_it_is_given():
+    """Margins given reach the optimiser (the report's optimal_truth keeps the
+    library's); without, the optimiser's own defaults apply."""
+    seen = []
+
+    def fake_solve(robot, x0, push, horizon, warm_start=None, **margins):
+        seen.append(margins)
+        return FakePlan(x0, push, horizon)
+
+    sim = SimulatedRobot(ROBOT, PushProfile.constant(20.0, HEAD), seed=0, noise_std=0.0)
+    for kw in ({"cop_margin": 0.003, "angle_margin": 0.03}, {}):
+        ctrl = OptimalController(ROBOT, horizon=20, **kw)
+        ctrl._solve = fake_solve
+        ctrl.step(sim.reset(), sim.truth)
+        assert seen[-1] == kw
+
+
 @pytest.mark.slow
 def test_optimal_controller_holds_a_pulse():
     ctrl = OptimalController(ROBOT, horizon=150)
