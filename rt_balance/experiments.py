@@ -919,6 +919,8 @@ def _limits(
     build = library.settings.get("build", {})
     margins = {"cop_margin": build.get("cop_margin"), "angle_margin": build.get("angle_margin")}
     out: dict[str, Any] = {"r": robot.head, "hold_duration": cfg.hold_duration}
+    if "optimal_truth" in cfg.limit_controllers:
+        out["optimal_truth_margins"] = margins  # None: the optimiser's own
     makers = {
         "lqr_truth": lambda: lqr_gs(robot, use_truth=True),
         "lqr_ekf": lambda: lqr_gs(robot, use_truth=False),
@@ -1228,6 +1230,91 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def _limits_markdown(results: dict[str, Any]) -> list[str]:
+    """The report's section on the largest constant head push held, as Markdown lines."""
+    lim = results["limits"]
+    lines = [
+        "",
+        "## Largest constant head push held",
+        "",
+        f"Constant push at the head (r = {lim['r']:.3f} m), held when the robot stands for "
+        f"{lim['hold_duration']:g} s; found by bisection to {results['config']['limit_tol']:g} N. "
+        "The bisection limit is the largest push from which any controller can recover "
+        "(trajectory optimisation on the model)."
+        + (
+            " The optimal controller follows the optimum itself, planned on that model "
+            "(the semi-implicit Euler step of eq. 2) from the true state for the true push, "
+            "on the simulated robot (RK4, finer): what it holds measures how much of the "
+            "bisection limit survives the difference between the two. (The optimiser keeps "
+            "the centre of pressure on the sole at the start of each held interval; the "
+            "simulated robot's fall test also looks along the interval and at its end.)"
+            if "optimal_truth" in lim["forward"]
+            else ""
+        ),
+        "",
+        "| controller | forward held [N] | forward falls at [N] | backward held [N] | "
+        "backward falls at [N] | forward / limit | backward / limit |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    fwd, bwd = lim["forward"], lim["backward"]
+    lines.append(
+        f"| any (bisection limit) | {_fmt(fwd['bisection'])} | | {_fmt(bwd['bisection'])} | | | |"
+    )
+    for name, label in (
+        ("lqr_truth", "LQR gain scheduling, true state"),
+        ("lqr_ekf", "LQR gain scheduling, estimator"),
+        ("library_truth", "library controller, true state"),
+        ("library_ekf", "library controller, estimator"),
+        ("optimal_truth", _optimal_label(lim.get("optimal_truth_margins", {}))),
+    ):
+        if name not in fwd:
+            continue
+        cells = []
+        for entry in (fwd, bwd):
+            falls = entry[f"{name}_falls_at"]
+            cells += [
+                f"{entry[name]:.1f}",
+                "beyond the search" if falls is None else f"{falls:.1f}",
+            ]
+        fracs = [_share(e[f"{name}_fraction_of_bisection"]) for e in (fwd, bwd)]
+        lines.append(f"| {label} | {' | '.join(cells)} | {fracs[0]} | {fracs[1]} |")
+    beyond = [
+        f"{label} {direction} ({entry[name]:.1f} N)"
+        for direction, entry in (("forward", fwd), ("backward", bwd))
+        for name, label in (
+            ("lqr_truth", "LQR, true state"),
+            ("lqr_ekf", "LQR, estimator"),
+            ("library_truth", "library, true state"),
+            ("library_ekf", "library, estimator"),
+            ("optimal_truth", "optimal, true state"),
+        )
+        if name in entry and entry["bisection"] is not None and entry[name] > entry["bisection"]
+    ]
+    if beyond:
+        lines += [
+            "",
+            "Held beyond the bisection limit: " + "; ".join(beyond) + ". The bisection limit "
+            "is the largest push for which the optimiser certifies a trajectory meeting every "
+            "limit over its horizon; just above it the optimiser reported no feasible "
+            "trajectory, yet a controller held the push on the simulated robot (RK4, not the "
+            "optimiser's semi-implicit Euler step, and judged by the fall test rather than the "
+            "optimiser's tolerances). The limit is then a lower bound on what can be "
+            "recovered, not an upper one.",
+        ]
+    return lines
+
+
+def _optimal_label(margins: dict[str, float | None]) -> str:
+    """The optimal controller's row label, with the margins its plans kept."""
+    if margins.get("cop_margin") is None and margins.get("angle_margin") is None:
+        return "optimal controller, true state (the optimiser's margins)"
+    cop, angle = margins.get("cop_margin") or 0.0, margins.get("angle_margin") or 0.0
+    return (
+        f"optimal controller, true state (the library's margins: CoP {1000 * cop:g} mm, "
+        f"joints {angle:g} rad)"
+    )
+
+
 def _pct(v: float | None) -> str:
     """A cost excess as a percentage; None (a fall where the optimal held) as 'fell'."""
     return "fell" if v is None else f"{100.0 * v:+.1f}%"
@@ -1330,69 +1417,8 @@ def _markdown(results: dict[str, Any]) -> str:
             shown = "—" if v is None else f"{100 * v:.1f}%"
         lines.append(f"| {names.get(key, key)} | {shown} | {_fmt(goal['met'])} |")
 
-    lim = results["limits"]
-    lines += [
-        "",
-        "## Largest constant head push held",
-        "",
-        f"Constant push at the head (r = {lim['r']:.3f} m), held when the robot stands for "
-        f"{lim['hold_duration']:g} s; found by bisection to {results['config']['limit_tol']:g} N. "
-        "The bisection limit is the largest push from which any controller can recover "
-        "(trajectory optimisation on the model). The optimal controller follows the "
-        "optimum itself, planned on that model (the semi-implicit Euler step of 10 ms) "
-        "from the true state for the true push, on the simulated robot (RK4 at 1 kHz): "
-        "what it holds measures how much of the bisection limit survives the "
-        "difference between the two.",
-        "",
-        "| controller | forward held [N] | forward falls at [N] | backward held [N] | "
-        "backward falls at [N] | forward / limit | backward / limit |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    fwd, bwd = lim["forward"], lim["backward"]
-    lines.append(
-        f"| any (bisection limit) | {_fmt(fwd['bisection'])} | | {_fmt(bwd['bisection'])} | | | |"
-    )
-    for name, label in (
-        ("lqr_truth", "LQR gain scheduling, true state"),
-        ("lqr_ekf", "LQR gain scheduling, estimator"),
-        ("library_truth", "library controller, true state"),
-        ("library_ekf", "library controller, estimator"),
-        ("optimal_truth", "optimal controller, true state (the library's margins)"),
-    ):
-        if name not in fwd:
-            continue
-        cells = []
-        for entry in (fwd, bwd):
-            falls = entry[f"{name}_falls_at"]
-            cells += [
-                f"{entry[name]:.1f}",
-                "beyond the search" if falls is None else f"{falls:.1f}",
-            ]
-        fracs = [_share(e[f"{name}_fraction_of_bisection"]) for e in (fwd, bwd)]
-        lines.append(f"| {label} | {' | '.join(cells)} | {fracs[0]} | {fracs[1]} |")
-    beyond = [
-        f"{label} {direction} ({entry[name]:.1f} N)"
-        for direction, entry in (("forward", fwd), ("backward", bwd))
-        for name, label in (
-            ("lqr_truth", "LQR, true state"),
-            ("lqr_ekf", "LQR, estimator"),
-            ("library_truth", "library, true state"),
-            ("library_ekf", "library, estimator"),
-            ("optimal_truth", "optimal, true state"),
-        )
-        if name in entry and entry["bisection"] is not None and entry[name] > entry["bisection"]
-    ]
-    if beyond:
-        lines += [
-            "",
-            "Held beyond the bisection limit: " + "; ".join(beyond) + ". The bisection limit "
-            "is the largest push for which the optimiser certifies a trajectory meeting every "
-            "limit over its horizon; just above it the optimiser reported no feasible "
-            "trajectory, yet a controller held the push on the simulated robot (RK4, not the "
-            "optimiser's semi-implicit Euler step, and judged by the fall test rather than the "
-            "optimiser's tolerances). The limit is then a lower bound on what can be "
-            "recovered, not an upper one.",
-        ]
+    lines += _limits_markdown(results)
+    fwd = results["limits"]["forward"]
     cache = results["bisection_cache"]
     if cache["cached"]:
         items = []

@@ -227,6 +227,9 @@ __all__ = ["PushImm", "PushImmSettings"]
 _SLOW_ALLOWANCE, _STIFF_ALLOWANCE = 0.1, 0.3
 """The force rows' allowance [N] by default on a model whose fastest mode is slow, and fast."""
 
+_TAYLOR, _RK4 = INTEGRATORS.index("taylor"), INTEGRATORS.index("rk4")
+"""The integrators' indices the propagation kernel takes (constants when compiled)."""
+
 logger = logging.getLogger(__name__)
 
 
@@ -247,7 +250,8 @@ class PushImmSettings:
             fastest mode ``omega`` (:meth:`Robot.fastest_mode`) has
             ``omega T <= taylor_below``, RK4 elsewhere.
         taylor_below: See ``integrator`` [-] (the paper's robot: ``omega T`` =
-            0.066, Taylor; the three-link human: 0.21, RK4).
+            0.066, Taylor; the three-link human: 0.21, RK4); it also picks the
+            default ``force_model_std``.
         angle_std: Process noise per step on the angles [rad].
         velocity_std: Process noise per step on the velocities [rad/s].
         push_std: Process noise per step on the push [N] (random walk).
@@ -342,8 +346,9 @@ class PushImmSettings:
             )
         if not self.taylor_below >= 0.0:
             raise ValueError("PushImmSettings: taylor_below must be >= 0.")
-        if self.force_model_std is not None and not self.force_model_std >= 0.0:
-            raise ValueError("PushImmSettings: force_model_std must be >= 0 or None.")
+        allowance = self.force_model_std
+        if allowance is not None and not (math.isfinite(allowance) and allowance >= 0.0):
+            raise ValueError("PushImmSettings: force_model_std must be finite and >= 0, or None.")
 
 
 class PushImm:
@@ -365,7 +370,9 @@ class PushImm:
         self.nq, self.nx, self.ny, self.nz = nq, nx, nx + 2, nq + 2
         self.nm = nx + 3  # a mode's state (x, b, p, r)
         self.r_max = float(robot.lengths[robot.push_link])
-        slow = robot.fastest_mode() * robot.T <= s.taylor_below
+        slow = True  # the stance's fastest mode, found only where a default needs it
+        if s.integrator == "auto" or s.force_model_std is None:
+            slow = robot.fastest_mode() * robot.T <= s.taylor_below
         self._integrator = s.integrator
         if s.integrator == "auto":
             self._integrator = "taylor" if slow else "rk4"
@@ -811,10 +818,11 @@ def _propagate_kernel(
     ``p``, ``r`` (n,) and the modes into the robot's bank, as in
     :func:`_mix_kernel`.
     """
-    if integrator != 2:  # not RK4
+    if integrator != _RK4:
         ddq, a_q, a_v, minv, w, h, jac_a = steps
         xs = ys[:, : x_next.shape[1]]
-        _bank_step_kernel(xs, ddq, a_q, a_v, minv, w, h, jac_a, x_next, jac, integrator == 1)
+        taylor = integrator == _TAYLOR
+        _bank_step_kernel(xs, ddq, a_q, a_v, minv, w, h, jac_a, x_next, jac, taylor)
     n, nx = x_next.shape
     width, nm = jac.shape[2], F.shape[1]
     FP, row = np.empty((nx, nm)), np.empty(nm)  # predict_anchored_into's scratch

@@ -1254,13 +1254,17 @@ def _push_torque_kernel(
 ) -> None:
     """Fill ``tau`` (nq,) with the push's ``J_c^T F`` alone, ``tau_i = p (o_iz - c_z)``.
 
-    The joints' heights are first written into ``tau`` (their x into a
-    scratch of k + 1; RK4's stages call this for every point).
+    The joints' heights are first written into ``tau``, then the push point's
+    (RK4's stages call this for every point: no arrays made).
     """
     tau[:] = 0.0
-    _, cz, _ = _chain_points_into(q, r, chain, k, np.empty(k + 1), tau[: k + 1])
+    z, phi = chain[1], 0.0
+    for j in range(k + 1):
+        tau[j] = z
+        phi += q[j]
+        z += (chain[2 + j] if j < k else r) * math.cos(phi)
     for m in range(k + 1):
-        tau[m] = p * (tau[m] - cz)
+        tau[m] = p * (tau[m] - z)
 
 
 @numba.njit(cache=True)

@@ -679,8 +679,9 @@ def test_the_force_allowance_follows_the_stances_fastest_mode():
         assert PushImm(robot, PushImmSettings(force_model_std=0.2)).force_model_std == 0.2
     with pytest.raises(ValueError, match="force_model_std"):
         PushImmSettings(force_model_std=-0.1)
-    with pytest.raises(ValueError, match="force_model_std"):
-        PushImmSettings(force_model_std=math.nan)
+    for bad in (math.nan, math.inf):
+        with pytest.raises(ValueError, match="force_model_std"):
+            PushImmSettings(force_model_std=bad)
 
 
 def test_an_unknown_integrator_is_one_clear_error():

@@ -239,3 +239,43 @@ def test_full_report_within_ten_minutes(tmp_path: Path) -> None:
     assert (
         results["limits"]["forward"]["library_truth"] >= results["limits"]["forward"]["lqr_truth"]
     )
+
+
+def test_the_optimal_controllers_held_push_keeps_the_librarys_margins(
+    robot: Robot, small_library: TrajectoryLibrary
+) -> None:
+    """The report's optimal_truth row: its controller is built with the library's
+    build margins, searched like the others, and labelled with those margins."""
+    from rt_balance.experiments import ExperimentConfig, _limits, _limits_markdown, _Targets
+
+    class Bound:  # a bisection limit at hand, as the report's cache gives it
+        def get(self, r: float, sign: int) -> float:
+            return 20.0
+
+    made: list[dict] = []
+
+    def optimal(robot: Robot, **kwargs: float) -> LqrGainScheduling:
+        made.append(kwargs)  # a quick stand-in that holds pushes on its own
+        return LqrGainScheduling(robot, use_truth=True)
+
+    cfg = ExperimentConfig(
+        hold_duration=0.3, limit_tol=8.0, limit_controllers=("optimal_truth",), horizon=40
+    )
+    lim = _limits(
+        robot,
+        small_library,
+        cfg,
+        Bound(),
+        _Targets(robot, Cost.paper(robot)),
+        (BalanceController, LqrGainScheduling, optimal),
+    )
+    build = small_library.settings["build"]
+    want = {"cop_margin": build["cop_margin"], "angle_margin": build["angle_margin"]}
+    assert made == [{"horizon": 40, **want}] * 2  # forward and backward
+    assert lim["optimal_truth_margins"] == want
+    for direction in ("forward", "backward"):
+        assert 0.0 < lim[direction]["optimal_truth"] <= 24.0
+    results = {"limits": lim, "config": {"limit_tol": cfg.limit_tol}}
+    text = "\n".join(_limits_markdown(results))
+    assert "the library's margins: CoP 3 mm, joints 0.03 rad" in text
+    assert "The optimal controller follows the optimum itself" in text
