@@ -515,13 +515,13 @@ class OptimalController(_Base):
         self._margins = {name: value for name, value in margins.items() if value is not None}
         self.horizon = int(horizon)
         self.tolerance = tolerance
-        self.solves = 0
         super().__init__(robot, use_truth=True, qp=qp)
 
     def _reset_law(self) -> None:
         self._plan: Any = None
         self._plan_push: tuple[float, float] | None = None
         self._plan_start = 0
+        self.solves = 0  # since the reset
 
     def _law(
         self, x_hat: np.ndarray, p_hat: float, r_hat: float, truth: Truth | None

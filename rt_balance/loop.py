@@ -176,6 +176,19 @@ def quiet_gc() -> Iterator[None]:
         gc.unfreeze()
 
 
+def _warm_up(controller: Controller, z: np.ndarray, truth: Truth) -> None:
+    """One controller step before the loop, then back to the start.
+
+    The step's compiled code is loaded (from numba's cache, or compiled) here
+    rather than in the first cycle, which took 100-130 ms for the three-link
+    human's IMM and would miss the first deadlines of a real-time run. The
+    reset leaves the controller as it was (every controller's reset restores
+    its estimator, QP warm start, law and counters), so the run is the same.
+    """
+    controller.step(z, truth)
+    controller.reset()
+
+
 def run(
     backend: Backend,
     controller: Controller,
@@ -210,6 +223,7 @@ def run(
     missed = 0
     controller.reset()
     z = backend.reset()
+    _warm_up(controller, z, backend.truth)
     meter.prime(backend.truth)
     k = 0
     last_cycle = 0.0

@@ -442,10 +442,25 @@ class TorqueQP:
         self._upper = np.concatenate((robot.u_max, np.zeros(self._n_rows)))
         self._u_max = robot.u_max.copy()
         self._r_max = float(robot.lengths[robot.push_link])
-        self.fallbacks = 0
-        self.solves = 0
-        self.closed_forms = 0
-        self.stale_warm_starts = 0
+        self.reset()
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Solve with active limits once, then reset: the compiled code of those paths loads now.
+
+        numba loads a compiled function (from its cache) at its first call:
+        12 ms for the one-active-row closed form, first reached when a push
+        first drives the ankle torque to the toe, in the middle of a recovery
+        and of a 10 ms cycle. Standing upright, a torque past the toe row
+        (one active row) and one past every row (proxsuite) reach them here.
+        """
+        robot, nu = self.robot, self.robot.nu
+        upright, rest = np.zeros(robot.nx), np.zeros(nu)
+        toe = np.zeros(nu)
+        toe[0] = self._u_max[0]
+        for u_des in (toe, 2.0 * self._u_max):
+            self.solve(u_des, upright, 0.0, 0.0, rest)
+        self.reset()
 
     def reset(self) -> None:
         """Forget the warm start and the counters."""

@@ -121,6 +121,26 @@ def test_realtime_clock_keeps_100_hz():
     assert summary.missed <= 8 and summary.clock == "realtime"
 
 
+def test_the_first_steps_loading_happens_before_the_first_deadline():
+    """A controller whose first step ever is slow (compiled code loaded on first
+    use: 100-130 ms for the three-link human's IMM) is stepped once and reset
+    before the loop, so no cycle of the run pays for it."""
+
+    class Cold(FakeController):
+        loaded = False
+
+        def step(self, z, truth=None):
+            if not self.loaded:
+                time.sleep(0.05)
+                self.loaded = True
+            return super().step(z, truth)
+
+    ctrl = Cold(np.zeros(2))
+    summary = run(FakeBackend(np.zeros(4), 0.0, 0.3), ctrl, 20, robot=ROBOT)
+    assert ctrl.loaded and len(ctrl.starts) == 20  # the warm-up's step was reset away
+    assert summary.step_p99 < 0.02, summary.step_p99
+
+
 def test_a_late_cycle_is_counted_and_skipped_not_caught_up():
     ctrl = FakeController(np.zeros(2), late={10}, late_by=0.035)
     summary = run(FakeBackend(np.zeros(4), 0.0, 0.3), ctrl, 30, robot=ROBOT, clock="realtime")
