@@ -12,6 +12,8 @@ u(k) for one period and gives z(k + 1). Two clocks:
 
 Per step it measures the controller's compute time, the whole cycle's time
 (with the recording) and, on the real-time clock, the slack to the deadline.
+Before the first cycle the controller steps once and is reset
+(:func:`_warm_up`): its compiled code loads then, not in the first cycle.
 
 Garbage collector: the loop runs inside :func:`quiet_gc`. Python's cyclic
 collector otherwise walks every tracked object alive (the model, the library,
