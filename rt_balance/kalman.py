@@ -25,7 +25,6 @@ __all__ = [
     "cholesky_into",
     "innovation_covariance",
     "innovation_covariance_into",
-    "joseph_step",
     "joseph_step_into",
     "joseph_update",
     "onto_interval",
@@ -199,21 +198,23 @@ def joseph_update(
 ) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Eqs. (17)-(20) on the components ``idx``: ``(y+, P+, NIS, log det S)``.
 
-    :func:`joseph_step` after :func:`innovation_covariance` and its
-    :func:`cholesky`. ``y`` and ``P`` are left as they are; the NIS is ``nan``
-    when ``S`` is not positive definite.
+    :func:`joseph_step_into` after :func:`innovation_covariance` and its
+    :func:`cholesky`, with scratch of its own. ``y`` and ``P`` are left as they
+    are; the NIS is ``nan`` when ``S`` is not positive definite.
     """
     PHt, Sn = innovation_covariance(P, H, T, idx)
     L, ok = cholesky(Sn)
     y_new, P_new = y.copy(), P.copy()
     if not ok:
         return y_new, P_new, math.nan, math.nan
-    nis, logdet = joseph_step(y_new, P_new, H, T, e, idx, PHt, L)
+    ny, m = y.shape[0], idx.size
+    work = (picks(H, idx), np.empty((m, ny + 1)), np.empty((ny, ny)), np.empty((ny, m)))
+    nis, logdet = joseph_step_into(y_new, P_new, H, T, e, idx, PHt, L, work)
     return y_new, P_new, nis, logdet
 
 
 @numba.njit(cache=True)
-def joseph_step(
+def joseph_step_into(
     y: np.ndarray,
     P: np.ndarray,
     H: np.ndarray,
@@ -222,6 +223,7 @@ def joseph_step(
     idx: np.ndarray,
     PHt: np.ndarray,
     L: np.ndarray,
+    work: tuple,
 ) -> tuple[float, float]:
     """Eqs. (17)-(20) in place on ``y`` (ny,) and ``P`` (ny, ny), from ``P H_u'`` and ``L``.
 
@@ -238,28 +240,10 @@ def joseph_step(
     :func:`picks`, read it). With the optimal ``K`` the bracket vanishes in
     exact arithmetic; computed, it is the Joseph form's correction of the
     rounding that keeps ``P+`` positive definite.
-    """
-    ny, m = y.shape[0], idx.size
-    work = (picks(H, idx), np.empty((m, ny + 1)), np.empty((ny, ny)), np.empty((ny, m)))
-    return joseph_step_into(y, P, H, T, e, idx, PHt, L, work)
 
-
-@numba.njit(cache=True)
-def joseph_step_into(
-    y: np.ndarray,
-    P: np.ndarray,
-    H: np.ndarray,
-    T: np.ndarray,
-    e: np.ndarray,
-    idx: np.ndarray,
-    PHt: np.ndarray,
-    L: np.ndarray,
-    work: tuple,
-) -> tuple[float, float]:
-    """:func:`joseph_step` with its scratch ``work`` (a bank of filters allocates it once).
-
-    ``work``: H's picks (m,) int (:func:`picks`), then ``K'`` beside ``S^-1
-    e_u`` (m, ny + 1), ``(I - K H_u) P`` (ny, ny) and the bracket (ny, m).
+    ``work``, the caller's scratch (a bank of filters allocates it once): H's
+    picks (m,) int (:func:`picks`), then ``K'`` beside ``S^-1 e_u`` (m, ny +
+    1), ``(I - K H_u) P`` (ny, ny) and the bracket (ny, m).
     """
     ny, m = y.shape[0], idx.size
     pick, Kt, AP, M = work
