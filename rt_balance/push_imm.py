@@ -51,8 +51,13 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   as much as its sensor noise, and linearised along the true motion the push
   stays uncertain by more than 10 N for the first 0.25 s; with this one it is
   within 3 N after 20 ms. ``P0`` says the robot starts at rest (3 mrad,
-  0.01 rad/s). The force rows get a linearisation allowance of 0.1 N. With
-  0.05 N the library controller lost the 50 N head pulse on 4 of 14 seeds and
+  0.01 rad/s), a step before the first measurement: the first step predicts
+  from it, so a push acting from z(0) on (every experiment's) is taken to
+  have acted for a step already, and the push estimate creeps up
+  over-confident for the first steps (the README's Status measures it and
+  a mend tried and not kept). The force rows get a linearisation allowance
+  of 0.1 N. With 0.05 N the library controller lost the 50 N head pulse on 4
+  of 14 seeds and
   the 55 N head push on 2 of 6; with 0.1 N both hold on every seed (0.2 N
   loses the 60 N push). On a model whose fastest mode is fast (the
   integrator's criterion, ``omega T > taylor_below``: the three-link human)
