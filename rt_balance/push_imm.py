@@ -57,9 +57,8 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   over-confident for the first steps (the README's Status measures it and
   a mend tried and not kept). The force rows get a linearisation allowance
   of 0.1 N. With 0.05 N the library controller lost the 50 N head pulse on 4
-  of 14 seeds and
-  the 55 N head push on 2 of 6; with 0.1 N both hold on every seed (0.2 N
-  loses the 60 N push). On a model whose fastest mode is fast (the
+  of 14 seeds and the 55 N head push on 2 of 6; with 0.1 N both hold on every
+  seed (0.2 N loses the 60 N push). On a model whose fastest mode is fast (the
   integrator's criterion, ``omega T > taylor_below``: the three-link human)
   the default is 0.3 N. There ``f_z``'s innovations in closed loop are about
   three times the paper's robot's (0.11 N rms under a 10 N head push,
