@@ -1,0 +1,151 @@
+"""Closed-loop held runs: how many seeds each push of a set holds, as a table.
+
+The README's counts ("134 of 160 runs held", the edge pushes, the three-link
+human's set) come from these sets: the library controller with the default
+estimator (:class:`rt_balance.push_imm.PushImm`) and the robot's default
+library on the simulated robot (1 kHz, the paper's sensor noise), one run per
+seed from standing with the push from t = 0, held when the robot is still
+standing at the end.
+
+* ``standard`` (the paper's robot, 4 s runs, the sequence 6.5 s): 42, 55, 60
+  and -30 N at the head, the 50 N pulse of 0.5 s at the head, the 15/45/25 N
+  sequence at the head, 45 and -35 N at 0.353 m (Fig. 17's height).
+* ``edge`` (the paper's robot, 4 s runs): -34, -36 and 62 N at the head;
+  49.7, -43.7 and 62 N at 0.353 m.
+* ``three_link`` (the three-link human, 3 s runs): 5, 10, 20, 30, -10 and
+  -20 N at the head, 20 N at 0.4 m.
+
+Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from multiprocessing import Pool
+
+from _timing import machine
+
+import rt_balance as rb
+from rt_balance.controllers import BalanceController
+from rt_balance.experiments import simulate
+from rt_balance.library.store import TrajectoryLibrary
+from rt_balance.plant import PushProfile
+from rt_balance.robot import bundled_urdf
+
+HEAD = "head"
+"""Stands for the pushed link's end in a case's location."""
+
+SETS: dict[str, tuple[str, float, list[tuple[str, float, float | str]]]] = {
+    "standard": (
+        "paper",
+        4.0,
+        [
+            ("constant", 42.0, HEAD),
+            ("constant", 55.0, HEAD),
+            ("constant", 60.0, HEAD),
+            ("constant", -30.0, HEAD),
+            ("pulse", 50.0, HEAD),
+            ("sequence", 0.0, HEAD),
+            ("constant", 45.0, 0.353),
+            ("constant", -35.0, 0.353),
+        ],
+    ),
+    "edge": (
+        "paper",
+        4.0,
+        [
+            ("constant", -34.0, HEAD),
+            ("constant", -36.0, HEAD),
+            ("constant", 62.0, HEAD),
+            ("constant", 49.7, 0.353),
+            ("constant", -43.7, 0.353),
+            ("constant", 62.0, 0.353),
+        ],
+    ),
+    "three_link": (
+        "three_link_human",
+        3.0,
+        [
+            ("constant", 5.0, HEAD),
+            ("constant", 10.0, HEAD),
+            ("constant", 20.0, HEAD),
+            ("constant", 30.0, HEAD),
+            ("constant", -10.0, HEAD),
+            ("constant", -20.0, HEAD),
+            ("constant", 20.0, 0.4),
+        ],
+    ),
+}
+"""Each set: the model, the runs' length [s] and its cases (kind, push [N], location [m])."""
+
+_MODELS: dict[str, tuple[rb.Robot, TrajectoryLibrary]] = {}
+"""Each worker's robots and default libraries, loaded once."""
+
+
+def _model(name: str) -> tuple[rb.Robot, TrajectoryLibrary]:
+    if name not in _MODELS:
+        robot = rb.Robot.paper() if name == "paper" else rb.Robot.from_urdf(bundled_urdf(name))
+        _MODELS[name] = (robot, TrajectoryLibrary.default(robot))
+    return _MODELS[name]
+
+
+def _profile(robot: rb.Robot, kind: str, p: float, where: float | str) -> PushProfile:
+    r = robot.head if where == HEAD else float(where)
+    if kind == "pulse":
+        return PushProfile.pulse(p, r, 0.5)
+    if kind == "sequence":
+        return PushProfile.sequence((15.0, 45.0, 25.0), r)
+    return PushProfile.constant(p, r)
+
+
+def held(job: tuple[str, tuple[str, float, float | str], int]) -> bool:
+    """Whether one run of a set's case on one seed stands to the end."""
+    name, (kind, p, where), seed = job
+    model, duration, _ = SETS[name]
+    robot, library = _model(model)
+    if kind == "sequence":
+        duration = 6.5
+    push = _profile(robot, kind, p, where)
+    trace = simulate(robot, BalanceController(robot, library), push, duration, seed=seed)
+    return trace.balanced
+
+
+def _label(kind: str, p: float, where: float | str) -> str:
+    at = "the head" if where == HEAD else f"{where} m"
+    if kind == "sequence":
+        return f"15/45/25 N sequence at {at}"
+    if kind == "pulse":
+        return f"{p:g} N for 0.5 s at {at}"
+    return f"{p:g} N at {at}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sets", nargs="+", choices=list(SETS), default=["standard", "edge"])
+    parser.add_argument("--seeds", nargs=2, type=int, default=(0, 20), metavar=("FIRST", "END"))
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    seeds = range(*args.seeds)
+    jobs = [(name, case, seed) for name in args.sets for case in SETS[name][2] for seed in seeds]
+    t0 = time.perf_counter()
+    with Pool(args.workers) as pool:
+        results = pool.map(held, jobs, chunksize=1)
+    print(f"machine: {machine()}; seeds {seeds.start}-{seeds.stop - 1}; ", end="")
+    print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
+    print()
+    print("| set | push | held | by seed |")
+    print("|---|---|---|---|")
+    for name in args.sets:
+        total = 0
+        for case in SETS[name][2]:
+            pairs = zip(jobs, results, strict=True)
+            runs = [ok for (n, c, _), ok in pairs if n == name and c == case]
+            total += sum(runs)
+            marks = "".join("1" if ok else "0" for ok in runs)
+            print(f"| {name} | {_label(*case)} | {sum(runs)} of {len(runs)} | `{marks}` |")
+        print(f"| {name} | all | {total} of {len(SETS[name][2]) * len(seeds)} | |")
+
+
+if __name__ == "__main__":
+    main()
