@@ -16,6 +16,7 @@ standing at the end.
   -20 N at the head, 20 N at 0.4 m.
 
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
+[--switch-band 0] (the library controller's ``switch_band`` [N])
 """
 
 from __future__ import annotations
@@ -99,15 +100,16 @@ def _profile(robot: rb.Robot, kind: str, p: float, where: float | str) -> PushPr
     return PushProfile.constant(p, r)
 
 
-def held(job: tuple[str, tuple[str, float, float | str], int]) -> bool:
+def held(job: tuple[str, tuple[str, float, float | str], int, float]) -> bool:
     """Whether one run of a set's case on one seed stands to the end."""
-    name, (kind, p, where), seed = job
+    name, (kind, p, where), seed, band = job
     model, duration, _ = SETS[name]
     robot, library = _model(model)
     if kind == "sequence":
         duration = 6.5
     push = _profile(robot, kind, p, where)
-    trace = simulate(robot, BalanceController(robot, library), push, duration, seed=seed)
+    controller = BalanceController(robot, library, switch_band=band)
+    trace = simulate(robot, controller, push, duration, seed=seed)
     return trace.balanced
 
 
@@ -125,13 +127,16 @@ def main() -> None:
     parser.add_argument("--sets", nargs="+", choices=list(SETS), default=["standard", "edge"])
     parser.add_argument("--seeds", nargs=2, type=int, default=(0, 20), metavar=("FIRST", "END"))
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--switch-band", type=float, default=0.0, metavar="N")
     args = parser.parse_args()
-    seeds = range(*args.seeds)
-    jobs = [(name, case, seed) for name in args.sets for case in SETS[name][2] for seed in seeds]
+    seeds, band = range(*args.seeds), args.switch_band
+    sets = [(name, case) for name in args.sets for case in SETS[name][2]]
+    jobs = [(name, case, seed, band) for name, case in sets for seed in seeds]
     t0 = time.perf_counter()
     with Pool(args.workers) as pool:
         results = pool.map(held, jobs, chunksize=1)
     print(f"machine: {machine()}; seeds {seeds.start}-{seeds.stop - 1}; ", end="")
+    print(f"switch_band {band:g} N; ", end="")
     print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
     print()
     print("| set | push | held | by seed |")
@@ -140,7 +145,7 @@ def main() -> None:
         total = 0
         for case in SETS[name][2]:
             pairs = zip(jobs, results, strict=True)
-            runs = [ok for (n, c, _), ok in pairs if n == name and c == case]
+            runs = [ok for (n, c, _, _), ok in pairs if n == name and c == case]
             total += sum(runs)
             marks = "".join("1" if ok else "0" for ok in runs)
             print(f"| {name} | {_label(*case)} | {sum(runs)} of {len(runs)} | `{marks}` |")

@@ -337,7 +337,8 @@ class BalanceController(_Base):
       over the r = 0.353 m grid with the true state the mean excess over the
       optimal controller's cost falls from +266 % to +3.2 %, the worst from
       +2139 % to +12 %). Where two neighbours lie too far apart to blend the
-      library switches between them as the paper does.
+      library switches between them as the paper does (with a hysteresis if
+      asked, ``switch_band``).
     * ``"nearest"``: the paper's V.A, the trajectory of the control region holding
       ``(p_hat, r_hat)`` and its closest knot
       (:meth:`rt_balance.library.store.TrajectoryLibrary.lookup`).
@@ -353,14 +354,32 @@ class BalanceController(_Base):
     continuity it recovers. ``continuity=None`` is the paper's closest state at
     every step.
 
+    Switch hysteresis (beyond the paper, the blend law; off by default): where
+    the library switches between two neighbours it does not blend (two
+    strategies, such as its 40 and 46.25 N head pushes, switched at 42.5 N,
+    where the deeper hip bend begins), ``switch_band > 0`` keeps the trajectory
+    of the last step while ``p_hat`` lies within ``switch_band`` [N] of the
+    switch on the other side, so that an estimate wobbling by a newton about
+    the truth does not change strategy back and forth. Measured with the
+    default library and estimator (``python benchmarks/held_runs.py
+    --switch-band 3``, seeds 0-79), 3 N against none: 49.7 N at 0.353 m (the switch there is at
+    51.25 N) held on 29 of 80 seeds instead of 5, the edge set 130 of 480
+    runs instead of 106, the standard set 543 of 640 instead of 541, the
+    three-link human's set 142 of 168 as before. It is off because it costs a
+    robot that is not its model: 1 % lighter under the 42 N head push, half a
+    newton below the switch, whose estimate wanders to 46 N in the recovery,
+    holds all of seeds 0-7 without it, 7 of them with 2 or 3 N and 6 with 4
+    to 6 N (tests/test_closed_loop.py holds it on seed 0).
+
     Args:
         robot: The model. library: A :class:`rt_balance.library.store.TrajectoryLibrary`
-            (``lookup(x_hat, p_hat, r_hat, blend=...)`` returning a
+            (``lookup(x_hat, p_hat, r_hat, blend=..., keep=..., band=...)`` returning a
             :class:`rt_balance.library.store.Lookup`, and ``blended_knot(pair,
             weight, knot)`` returning ``knot, x, u, K``).
         use_truth: Use the true state and push instead of the EKF's.
         law: ``"blend"`` or ``"nearest"`` (see above).
         continuity: Factor of the knot-continuity rule, or None.
+        switch_band: Half-width [N] of the switch hysteresis (see above).
         estimator, qp: As for every controller (see :class:`_Base`).
     """
 
@@ -376,28 +395,35 @@ class BalanceController(_Base):
         use_truth: bool = False,
         law: str = "blend",
         continuity: float | None = 4.0,
+        switch_band: float = 0.0,
         estimator: Any | None = None,
         qp: TorqueQP | None = None,
     ) -> None:
         if continuity is not None and not continuity >= 1.0:
             raise ValueError(f"continuity must be at least 1 (or None), not {continuity}.")
+        if not (math.isfinite(switch_band) and switch_band >= 0.0):
+            raise ValueError(f"switch_band must be a non-negative push [N], not {switch_band}.")
         if law not in self.LAWS:
             raise ValueError(f"law must be one of {', '.join(self.LAWS)}, not {law!r}.")
         self.library = library
         self.law = law
         self._blend = law == "blend"
         self.continuity = continuity
+        self.switch_band = float(switch_band)
         nq = robot.nq
         self._weights = [STATE_WEIGHTS_ANGLE] * nq + [STATE_WEIGHTS_VELOCITY] * (robot.nx - nq)
         super().__init__(robot, use_truth=use_truth, estimator=estimator, qp=qp)
 
     def _reset_law(self) -> None:
         self._last: tuple[tuple[int, int], int] = ((-1, -1), -1)
+        self._last_traj = -1
 
     def _law(
         self, x_hat: np.ndarray, p_hat: float, r_hat: float, truth: Truth | None
     ) -> tuple[np.ndarray, int, int, np.ndarray, np.ndarray]:
-        look = self.library.lookup(x_hat, p_hat, r_hat, blend=self._blend)
+        look = self.library.lookup(
+            x_hat, p_hat, r_hat, blend=self._blend, keep=self._last_traj, band=self.switch_band
+        )
         traj, knot, pair = int(look.traj), int(look.knot), look.pair
         x_bar, u_bar, K_bar = look.x_bar, look.u_bar, look.K_bar
         if self.continuity is not None and pair == self._last[0]:
@@ -410,6 +436,7 @@ class BalanceController(_Base):
             if d_next <= self.continuity * d_closest + 1e-4:
                 knot, x_bar, u_bar, K_bar = nxt, x_next, u_next, K_next
         self._last = (pair, knot)
+        self._last_traj = traj
         u_des = u_bar - K_bar @ (x_hat - x_bar)
         return u_des, traj, knot, x_bar, u_bar
 

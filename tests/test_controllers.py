@@ -97,6 +97,32 @@ def test_library_controller_applies_eq_7_through_the_qp(small_library, continuit
     assert (followed > 0) is (continuity is not None)
 
 
+@pytest.mark.parametrize("band", [0.0, 3.0])
+def test_library_controller_keeps_its_strategy_while_the_push_wobbles_at_a_switch(band):
+    """The shipped library switches from its 40 N to its 46.25 N head trajectory at 42.5 N
+    (they are not blended). A push that wobbles between 42 and 43 N from step to step
+    flips the law at every step without the hysteresis and keeps the first with 3 N."""
+    library = TrajectoryLibrary.default(ROBOT)
+    ctrl = BalanceController(ROBOT, library, use_truth=True, switch_band=band)
+    sim = SimulatedRobot(ROBOT, PushProfile.constant(42.0, HEAD), seed=0)
+    z, x = sim.reset(), np.zeros(ROBOT.nx)
+    pushes = [42.0, 43.0] * 4
+    used = []
+    for p in pushes:
+        ctrl.step(z, Truth(x, p, HEAD))
+        used.append(float(library.arrays["push"][ctrl.last.traj, 0]))
+    if band:
+        assert used == [40.0] * len(pushes)
+    else:
+        assert used == [40.0, 46.25] * 4
+
+
+def test_library_controller_rejects_a_bad_switch_band(small_library):
+    for band in (-1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="switch_band"):
+            BalanceController(ROBOT, small_library, switch_band=band)
+
+
 @pytest.mark.parametrize("continuity", [None, 4.0])
 def test_blend_law_applies_eq_7_on_the_blend_of_the_two_pushes_around(small_library, continuity):
     """15 N lies between the 0 and 20 N trajectories: the law is 1/4 of one and 3/4 of the

@@ -233,6 +233,26 @@ def test_default_library_blends_but_where_the_hip_bend_appears(robot):
     assert push[got.traj, 0] == 40.0 and got.pair == (got.traj, got.traj)
 
 
+def test_a_switch_keeps_the_last_trajectory_within_its_band(robot):
+    """At the head the 40/46.25 N pair switches at 42.5 N; a caller on one side stays on it
+    while the push lies within the band beyond the switch, and the plain lookup ignores it."""
+    library = TrajectoryLibrary.default(robot)
+    push = library.arrays["push"]
+    x, head = np.zeros(4), robot.head
+
+    def side(p, keep=-1, band=0.0):
+        return float(push[library.lookup(x, p, head, blend=True, keep=keep, band=band).traj, 0])
+
+    low, high = (int(library.lookup(x, p, head, blend=True).traj) for p in (42.0, 43.0))
+    assert (side(42.4), side(42.6)) == (40.0, 46.25)
+    assert side(42.6, keep=low, band=3.0) == side(45.4, keep=low, band=3.0) == 40.0
+    assert side(45.6, keep=low, band=3.0) == 46.25
+    assert side(40.1, keep=high, band=3.0) == 46.25 and side(40.1, keep=high, band=2.0) == 40.0
+    assert side(43.0, keep=high) == side(43.0, keep=low) == 46.25  # no band: the edge
+    plain = library.lookup(x, 42.6, head, keep=low, band=3.0)
+    assert push[plain.traj, 0] == push[library.lookup(x, 42.6, head).traj, 0]
+
+
 def test_regions_choose_the_trajectory(robot):
     lib = synthetic(robot)
     assert set(lib.trajectory_for(0.0, 0.3)) == {10, 21, 22, 23}

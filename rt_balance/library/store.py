@@ -32,7 +32,11 @@ order in the distance between the two; a pair whose half-way blend is not one
 (its one-step residual under eq. (2) at the mid push exceeds
 :data:`BLEND_DEFECT_LIMIT`) lies too far apart for a linear model of the
 family, and is not blended: its law switches at the region edge between the
-two, as in :meth:`lookup`. (Extrapolating a neighbouring pair's blend up to
+two, as in :meth:`lookup`, with a hysteresis the caller may ask for
+(``lookup(..., keep=t, band=b)``: the side of the trajectory ``t`` it used last
+is kept while ``p_hat`` lies within ``b`` newtons beyond the split), so that an
+estimate that wobbles around the edge does not switch the law between two
+strategies step by step. (Extrapolating a neighbouring pair's blend up to
 that edge was tried: 49.2 N on Fig. 17 went from +8.4 % to +1.4 %, but at the
 head the 33.75/40 N blend extrapolated to 42 N let the foot tilt at 1.2 s with
 the push estimated, where the 40 N trajectory alone holds.) The cell's
@@ -542,16 +546,30 @@ class TrajectoryLibrary:
         knots, _ = self._cell(p_hat, r_hat)
         return np.unique(self._knot_traj[knots])
 
-    def lookup(self, x_hat: np.ndarray, p_hat: float, r_hat: float, blend: bool = False) -> Lookup:
+    def lookup(
+        self,
+        x_hat: np.ndarray,
+        p_hat: float,
+        r_hat: float,
+        blend: bool = False,
+        keep: int = -1,
+        band: float = 0.0,
+    ) -> Lookup:
         """The control law for an estimate (paper V.A): region, then closest state.
 
         Args:
             x_hat: (nx,) state estimate. p_hat: push estimate [N]. r_hat: its location [m].
             blend: Blend the row's two constant-push trajectories around ``p_hat``
                 (:meth:`_lookup_blended`) instead of taking the region's trajectory.
+            keep: The trajectory the caller's last lookup chose (-1: none). With
+                ``blend``, at a pair split at its region edge the lookup keeps it
+                while ``p_hat`` lies within ``band`` [N] of the split on the other
+                side (hysteresis; the module docstring). Without ``blend``,
+                unused (the paper's regions switch at their edges).
+            band: Half-width [N] of that hysteresis (0: none).
         """
         if blend:
-            return self._lookup_blended(x_hat, p_hat, r_hat)
+            return self._lookup_blended(x_hat, p_hat, r_hat, keep, band)
         knots, scaled = self._cell(p_hat, r_hat)
         i = int(knots[_closest_knot(scaled, np.asarray(x_hat, dtype=float), self._sqrt_w)])
         traj = int(self._knot_traj[i])
@@ -559,12 +577,15 @@ class TrajectoryLibrary:
         knot = i - int(a["offsets"][traj])
         return Lookup(traj, knot, a["xs"][i], a["us"][i], a["K"][i], (traj, traj), 0.0)
 
-    def _lookup_blended(self, x_hat: np.ndarray, p_hat: float, r_hat: float) -> Lookup:
+    def _lookup_blended(
+        self, x_hat: np.ndarray, p_hat: float, r_hat: float, keep: int, band: float
+    ) -> Lookup:
         """The law blended between the row's two pushes around ``p_hat`` (see the module).
 
         The row of the region table holding ``r_hat`` (the nearest beyond it), the
         constant-push pair ``p_i <= p_hat < p_{i+1}`` and ``w`` (0 or 1 on a pair
-        split at its region edge, see :meth:`_index_blends`); then the knot of the
+        split at its region edge, see :meth:`_index_blends`, the side of ``keep``
+        while ``p_hat`` is within ``band`` of the split); then the knot of the
         blend closest to ``x_hat`` under D', or a knot of the cell's other kinds of
         trajectory when one is closer.
 
@@ -582,7 +603,10 @@ class TrajectoryLibrary:
         seg = segments[s]
         p_a, p_b = pushes[s], pushes[min(s + 1, len(pushes) - 1)]
         if seg.split is not None:
-            w = 0.0 if p_hat < seg.split else 1.0
+            side = 0 if p_hat < seg.split else 1
+            if seg.pair[side] != keep and keep in seg.pair and abs(p_hat - seg.split) < band:
+                side = 1 - side
+            w = float(side)
         else:
             w = float((p_hat - p_a) / (p_b - p_a)) if p_b > p_a else 0.0
             w = 0.0 if math.isnan(w) else min(max(w, 0.0), 1.0)
