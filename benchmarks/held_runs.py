@@ -16,7 +16,9 @@ standing at the end.
   -20 N at the head, 20 N at 0.4 m.
 
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
-[--switch-band 0] (the library controller's ``switch_band`` [N])
+[--switch-band 0] (the library controller's ``switch_band`` [N]); the README's
+three-link count is ``--sets three_link --seeds 0 12``. A default library not
+in the cache is built first, in this process.
 """
 
 from __future__ import annotations
@@ -129,8 +131,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--switch-band", type=float, default=0.0, metavar="N")
     args = parser.parse_args()
+    if not args.switch_band >= 0.0:
+        parser.error("--switch-band must be a non-negative push [N].")
+    names = list(dict.fromkeys(args.sets))
+    for name in names:  # loaded (or built) here: the pool's workers inherit them
+        _model(SETS[name][0])
     seeds, band = range(*args.seeds), args.switch_band
-    sets = [(name, case) for name in args.sets for case in SETS[name][2]]
+    sets = [(name, case) for name in names for case in SETS[name][2]]
     jobs = [(name, case, seed, band) for name, case in sets for seed in seeds]
     t0 = time.perf_counter()
     with Pool(args.workers) as pool:
@@ -141,7 +148,7 @@ def main() -> None:
     print()
     print("| set | push | held | by seed |")
     print("|---|---|---|---|")
-    for name in args.sets:
+    for name in names:
         total = 0
         for case in SETS[name][2]:
             pairs = zip(jobs, results, strict=True)

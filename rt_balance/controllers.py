@@ -359,21 +359,22 @@ class BalanceController(_Base):
     strategies, such as its 40 and 46.25 N head pushes, switched at 42.5 N,
     where the deeper hip bend begins), ``switch_band > 0`` keeps the trajectory
     of the last step while ``p_hat`` lies within ``switch_band`` [N] of the
-    switch on the other side, so that an estimate wobbling by a newton about
-    the truth does not change strategy back and forth. Measured with the
-    default library and estimator (``python benchmarks/held_runs.py
-    --switch-band 3``, seeds 0-79), 3 N against none: 49.7 N at 0.353 m (the switch there is at
-    51.25 N) held on 29 of 80 seeds instead of 5, the edge set 130 of 480
-    runs instead of 106, the standard set 543 of 640 instead of 541, the
-    three-link human's set 142 of 168 as before. It is off because it costs a
-    robot that is not its model: 1 % lighter under the 42 N head push, half a
-    newton below the switch, whose estimate wanders to 46 N in the recovery,
-    holds all of seeds 0-7 without it, 7 of them with 2 or 3 N and 6 with 4
-    to 6 N (tests/test_closed_loop.py holds it on seed 0).
+    switch on the other side (and between the pair's own pushes), so that an
+    estimate wobbling by a newton about the truth does not change strategy back
+    and forth. Measured with the default library and estimator (``python
+    benchmarks/held_runs.py --switch-band 3``, seeds 0-79), 3 N against none:
+    49.7 N at 0.353 m (the switch there is at 51.25 N) held on 29 of 80 seeds
+    instead of 5, the edge set 130 of 480 runs instead of 106, the standard set
+    543 of 640 instead of 541, the three-link human's set 142 of 168 as before.
+    It is off because it costs a robot that is not its model: 1 % lighter under
+    the 42 N head push, half a newton below the switch, whose estimate wanders
+    to 46 N in the recovery, holds all of seeds 0-7 without it, 7 of them with 2
+    or 3 N and 6 with 4 to 6 N (tests/test_closed_loop.py holds it on seed 0).
 
     Args:
         robot: The model. library: A :class:`rt_balance.library.store.TrajectoryLibrary`
-            (``lookup(x_hat, p_hat, r_hat, blend=..., keep=..., band=...)`` returning a
+            (``lookup(x_hat, p_hat, r_hat, blend=...)``, with ``keep=...,
+            band=...`` too when ``switch_band`` is set, returning a
             :class:`rt_balance.library.store.Lookup`, and ``blended_knot(pair,
             weight, knot)`` returning ``knot, x, u, K``).
         use_truth: Use the true state and push instead of the EKF's.
@@ -405,6 +406,8 @@ class BalanceController(_Base):
             raise ValueError(f"switch_band must be a non-negative push [N], not {switch_band}.")
         if law not in self.LAWS:
             raise ValueError(f"law must be one of {', '.join(self.LAWS)}, not {law!r}.")
+        if switch_band and law != "blend":
+            raise ValueError("switch_band applies to the blend law only.")
         self.library = library
         self.law = law
         self._blend = law == "blend"
@@ -421,9 +424,12 @@ class BalanceController(_Base):
     def _law(
         self, x_hat: np.ndarray, p_hat: float, r_hat: float, truth: Truth | None
     ) -> tuple[np.ndarray, int, int, np.ndarray, np.ndarray]:
-        look = self.library.lookup(
-            x_hat, p_hat, r_hat, blend=self._blend, keep=self._last_traj, band=self.switch_band
-        )
+        if self.switch_band:
+            look = self.library.lookup(
+                x_hat, p_hat, r_hat, blend=True, keep=self._last_traj, band=self.switch_band
+            )
+        else:
+            look = self.library.lookup(x_hat, p_hat, r_hat, blend=self._blend)
         traj, knot, pair = int(look.traj), int(look.knot), look.pair
         x_bar, u_bar, K_bar = look.x_bar, look.u_bar, look.K_bar
         if self.continuity is not None and pair == self._last[0]:

@@ -115,12 +115,17 @@ def test_library_controller_keeps_its_strategy_while_the_push_wobbles_at_a_switc
         assert used == [40.0] * len(pushes)
     else:
         assert used == [40.0, 46.25] * 4
+    ctrl.reset()  # forgets the trajectory it kept
+    ctrl.step(z, Truth(x, 43.0, HEAD))
+    assert library.arrays["push"][ctrl.last.traj, 0] == 46.25
 
 
 def test_library_controller_rejects_a_bad_switch_band(small_library):
     for band in (-1.0, math.inf, math.nan):
         with pytest.raises(ValueError, match="switch_band"):
             BalanceController(ROBOT, small_library, switch_band=band)
+    with pytest.raises(ValueError, match="blend law only"):
+        BalanceController(ROBOT, small_library, law="nearest", switch_band=3.0)
 
 
 @pytest.mark.parametrize("continuity", [None, 4.0])

@@ -249,6 +249,18 @@ def test_a_switch_keeps_the_last_trajectory_within_its_band(robot):
     assert side(45.6, keep=low, band=3.0) == 46.25
     assert side(40.1, keep=high, band=3.0) == 46.25 and side(40.1, keep=high, band=2.0) == 40.0
     assert side(43.0, keep=high) == side(43.0, keep=low) == 46.25  # no band: the edge
+    assert side(42.4, keep=low, band=3.0) == 40.0 and side(42.6, band=3.0) == 46.25
+    lower = int(library.lookup(x, 37.0, head, blend=True).pair[0])  # 33.75 N: another pair
+    assert side(42.6, keep=lower, band=3.0) == 46.25
+    for keep in (-1, low, high, lower):  # no band: the lookup of old, whole
+        got, old = library.lookup(x, 42.6, head, True, keep), library.lookup(x, 42.6, head, True)
+        assert (got.traj, got.knot, got.pair, got.weight) == (
+            old.traj,
+            old.knot,
+            old.pair,
+            old.weight,
+        )
+        assert all(np.array_equal(a, b) for a, b in zip(got[2:5], old[2:5], strict=True))
     plain = library.lookup(x, 42.6, head, keep=low, band=3.0)
     assert push[plain.traj, 0] == push[library.lookup(x, 42.6, head).traj, 0]
 

@@ -34,7 +34,8 @@ order in the distance between the two; a pair whose half-way blend is not one
 family, and is not blended: its law switches at the region edge between the
 two, as in :meth:`lookup`, with a hysteresis the caller may ask for
 (``lookup(..., keep=t, band=b)``: the side of the trajectory ``t`` it used last
-is kept while ``p_hat`` lies within ``b`` newtons beyond the split), so that an
+is kept while ``p_hat`` lies within ``b`` newtons beyond the split and between
+the pair's pushes), so that an
 estimate that wobbles around the edge does not switch the law between two
 strategies step by step. (Extrapolating a neighbouring pair's blend up to
 that edge was tried: 49.2 N on Fig. 17 went from +8.4 % to +1.4 %, but at the
@@ -564,7 +565,8 @@ class TrajectoryLibrary:
             keep: The trajectory the caller's last lookup chose (-1: none). With
                 ``blend``, at a pair split at its region edge the lookup keeps it
                 while ``p_hat`` lies within ``band`` [N] of the split on the other
-                side (hysteresis; the module docstring). Without ``blend``,
+                side and between the pair's pushes (hysteresis; the module
+                docstring). Without ``blend``,
                 unused (the paper's regions switch at their edges).
             band: Half-width [N] of that hysteresis (0: none).
         """
@@ -591,6 +593,7 @@ class TrajectoryLibrary:
 
         Args:
             x_hat: (nx,) state estimate. p_hat: push estimate [N]. r_hat: its location [m].
+            keep, band: The hysteresis at a split, as in :meth:`lookup`.
 
         Returns:
             The blended ``x_bar``, ``u_bar``, ``K_bar`` at the knot (eq. 7's terms);
