@@ -16,7 +16,8 @@ standing at the end.
   -20 N at the head, 20 N at 0.4 m.
 
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
-[--switch-band 0] (the library controller's ``switch_band`` [N]); the README's
+[--switch-band 0] (the library controller's ``switch_band`` [N]) [--update-first]
+(the estimator's ``PushImmSettings(predict_first=False)``); the README's
 three-link count is ``--sets three_link --seeds 0 12``. A default library not
 in the cache is built first, in this process.
 """
@@ -34,6 +35,7 @@ from rt_balance.controllers import BalanceController
 from rt_balance.experiments import simulate
 from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.plant import PushProfile
+from rt_balance.push_imm import PushImm, PushImmSettings
 from rt_balance.robot import bundled_urdf
 
 HEAD = "head"
@@ -102,15 +104,16 @@ def _profile(robot: rb.Robot, kind: str, p: float, where: float | str) -> PushPr
     return PushProfile.constant(p, r)
 
 
-def held(job: tuple[str, tuple[str, float, float | str], int, float]) -> bool:
+def held(job: tuple[str, tuple[str, float, float | str], int, float, bool]) -> bool:
     """Whether one run of a set's case on one seed stands to the end."""
-    name, (kind, p, where), seed, band = job
+    name, (kind, p, where), seed, band, update_first = job
     model, duration, _ = SETS[name]
     robot, library = _model(model)
     if kind == "sequence":
         duration = 6.5
     push = _profile(robot, kind, p, where)
-    controller = BalanceController(robot, library, switch_band=band)
+    estimator = PushImm(robot, PushImmSettings(predict_first=not update_first))
+    controller = BalanceController(robot, library, switch_band=band, estimator=estimator)
     trace = simulate(robot, controller, push, duration, seed=seed)
     return trace.balanced
 
@@ -130,6 +133,7 @@ def main() -> None:
     parser.add_argument("--seeds", nargs=2, type=int, default=(0, 20), metavar=("FIRST", "END"))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--switch-band", type=float, default=0.0, metavar="N")
+    parser.add_argument("--update-first", action="store_true")
     args = parser.parse_args()
     if not args.switch_band >= 0.0:
         parser.error("--switch-band must be a non-negative push [N].")
@@ -138,12 +142,12 @@ def main() -> None:
         _model(SETS[name][0])
     seeds, band = range(*args.seeds), args.switch_band
     sets = [(name, case) for name in names for case in SETS[name][2]]
-    jobs = [(name, case, seed, band) for name, case in sets for seed in seeds]
+    jobs = [(name, case, seed, band, args.update_first) for name, case in sets for seed in seeds]
     t0 = time.perf_counter()
     with Pool(args.workers) as pool:
         results = pool.map(held, jobs, chunksize=1)
     print(f"machine: {machine()}; seeds {seeds.start}-{seeds.stop - 1}; ", end="")
-    print(f"switch_band {band:g} N; ", end="")
+    print(f"switch_band {band:g} N; predict_first {not args.update_first}; ", end="")
     print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
     print()
     print("| set | push | held | by seed |")
@@ -152,7 +156,7 @@ def main() -> None:
         total = 0
         for case in SETS[name][2]:
             pairs = zip(jobs, results, strict=True)
-            runs = [ok for (n, c, _, _), ok in pairs if n == name and c == case]
+            runs = [ok for (n, c, *_), ok in pairs if n == name and c == case]
             total += sum(runs)
             marks = "".join("1" if ok else "0" for ok in runs)
             print(f"| {name} | {_label(*case)} | {sum(runs)} of {len(runs)} | `{marks}` |")

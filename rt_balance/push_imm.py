@@ -50,25 +50,26 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   not the paper's ``0.01^2``. With the paper's ``S`` every angle random-walks
   as much as its sensor noise, and linearised along the true motion the push
   stays uncertain by more than 10 N for the first 0.25 s; with this one it is
-  within 3 N after 20 ms. ``P0`` says the robot starts at rest (3 mrad,
-  0.01 rad/s), a step before the first measurement: the first step predicts
-  from it, so a push acting from z(0) on (every experiment's) is taken to
-  have acted for a step already, and the push estimate creeps up
-  over-confident for the first steps (the README's Status measures it and
-  a mend tried and not kept). The force rows get a linearisation allowance
-  of 0.1 N. With 0.05 N the library controller lost the 50 N head pulse on 4
-  of 14 seeds and the 55 N head push on 2 of 6; with 0.1 N both hold on every
-  seed (0.2 N loses the 60 N push). On a model whose fastest mode is fast (the
-  integrator's criterion, ``omega T > taylor_below``: the three-link human)
-  the default is 0.3 N. There ``f_z``'s innovations in closed loop are about
-  three times the paper's robot's (0.11 N rms under a 10 N head push,
-  against 0.04 N under 30 N), and with 0.1 N the estimate of the
-  hip drifted over seconds (to 7 sigma in angle and 13 in velocity before a
-  fall at 3 s under a 10 N head push, seed 0). With its default library the
-  library controller held 60 of 84 five-second runs with 0.1 N and 71 with
-  0.3 N (head pushes of 5, 10, 20, 30, -10 and -20 N and 20 N at 0.4 m, seeds
-  0-11; 0.2 and 0.5 N: 68 in 3 s runs), and the largest head push it holds
-  on seed 0 rose from 4.4 to 26.6 N (``rt-balance reproduce``).
+  within 3 N after 20 ms. ``P0`` says the robot starts at rest (3 mrad, 0.01
+  rad/s), a step before the first measurement: the first step predicts from
+  it, so a push acting from z(0) on (every experiment's) is taken to have
+  acted for a step already, and the push estimate creeps up over-confident for
+  the first steps. ``predict_first=False`` updates ``P0`` unpredicted at the
+  first step instead (consistent from the first step; the README's Status
+  measures both, and why it is not the default). The force rows get a
+  linearisation allowance of 0.1 N. With 0.05 N the library controller lost
+  the 50 N head pulse on 4 of 14 seeds and the 55 N head push on 2 of 6; with
+  0.1 N both hold on every seed (0.2 N loses the 60 N push). On a model whose
+  fastest mode is fast (the integrator's criterion, ``omega T >
+  taylor_below``: the three-link human) the default is 0.3 N. There ``f_z``'s
+  innovations in closed loop are about three times the paper's robot's (0.11 N
+  rms under a 10 N head push, against 0.04 N under 30 N), and with 0.1 N the
+  estimate of the hip drifted over seconds (to 7 sigma in angle and 13 in
+  velocity before a fall at 3 s under a 10 N head push, seed 0). With its
+  default library the library controller held 60 of 84 five-second runs with
+  0.1 N and 71 with 0.3 N (head pushes of 5, 10, 20, 30, -10 and -20 N and 20
+  N at 0.4 m, seeds 0-11; 0.2 and 0.5 N: 68 in 3 s runs), and the largest head
+  push it holds on seed 0 rose from 4.4 to 26.6 N (``rt-balance reproduce``).
 * The force rows are second-order in the angles (the second-order filter of
   Gelb's *Applied Optimal Estimation*, ch. 6, on the angle block): each mode
   predicts the force as ``f(y) + tr(C_i P_qq) / 2`` and adds
@@ -287,6 +288,11 @@ class PushImmSettings:
             mode's NIS (nz degrees of freedom).
         onset_std: Push standard deviation [N] added at an onset.
         gate_probability: Per-component gate, as the EKF's ``"component"`` gate.
+        predict_first: The first step after a reset predicts from ``P0`` as
+            every later step does (``P0`` a step before the first measurement;
+            the default) or, False, updates ``P0`` itself (``P0`` at the first
+            measurement: consistent for a push acting from z(0) on, the
+            module docstring's ``S`` bullet and the README's Status).
         reinit_after: Re-initialise after a component was rejected this many
             consecutive steps.
         stuck_after: A component repeating exactly this many steps is dropped (0: never).
@@ -314,6 +320,7 @@ class PushImmSettings:
     onset_probability: float = 0.9999
     onset_std: float = 30.0
     gate_probability: float = 0.9999
+    predict_first: bool = True
     reinit_after: int = 3
     stuck_after: int = 10
     push_limit: float = 1000.0
@@ -507,6 +514,7 @@ class PushImm:
         self._screen.reset()
         self._q_good[:] = 0.0
         self._dropped = 0
+        self._first = not self.settings.predict_first  # the next step updates P0 unpredicted
         x, y, var = np.empty(self.nx), np.empty(self.ny), np.empty(self.ny)
         self._mixture(x, y, var)
         e, used = np.zeros(self.nz), np.zeros(self.nz, bool)
@@ -565,6 +573,10 @@ class PushImm:
     def step(self, u_prev: np.ndarray, z: np.ndarray) -> Estimate:
         """Mix, predict with ``u(k-1)``, test for an onset, update with ``z(k)``, combine.
 
+        With ``PushImmSettings.predict_first=False`` the first step after
+        :meth:`reset` has no prediction: ``P0`` is the state at that step's
+        measurement.
+
         Args:
             u_prev: (nu,) the torque ``u(k-1)`` [N m] applied while ``z`` was measured.
             z: (nz,) the measurement (angles [rad], ankle force [N]); non-finite
@@ -582,6 +594,7 @@ class PushImm:
             nis, gated, reason = self._filter(u, z, x, e, used, y, var)
         except (ValueError, np.linalg.LinAlgError) as err:
             reason = f"the model or the update failed ({err})"
+        self._first = False
         reinit = reason is not None
         if reinit:
             self._reinitialise(z, self._usable, reason)
@@ -634,13 +647,16 @@ class PushImm:
         # Prediction (eqs. 13, 15, 16): one step from ABA's derivatives at the
         # mixed modes (RK4's further stages need Pinocchio between them, the
         # others are compiled in the propagation), the anchor r = r_j (a scalar
-        # update per mode), then eq. (14) at the result.
-        bank.derivatives()
-        if self._integrator == "rk4":
-            xs, p, r = self._ys[:, : self.nx], self._p, self._r
-            robot._bank_predict(bank, xs, u, p, r, "rk4", self._x_next, self._step_jac)
-        if not _propagate_kernel(*self._propagate_args, u):
-            robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
+        # update per mode), then eq. (14) at the result. Without
+        # predict_first, the first step after a reset updates P0 itself, the
+        # state at z(0) (the mixing left the modes in the bank).
+        if not self._first:
+            bank.derivatives()
+            if self._integrator == "rk4":
+                xs, p, r = self._ys[:, : self.nx], self._p, self._r
+                robot._bank_predict(bank, xs, u, p, r, "rk4", self._x_next, self._step_jac)
+            if not _propagate_kernel(*self._propagate_args, u):
+                robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
         bank.derivatives()
         status, nis, gated, best, first_gated, bias, pr = _update_all_kernel(
             *self._update_args, z, e, used, x, y, var
