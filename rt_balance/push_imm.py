@@ -496,6 +496,7 @@ class PushImm:
 
     def __setstate__(self, state: dict) -> None:
         """A copied or unpickled filter takes its own robot's bank."""
+        state.setdefault("_first", False)  # a state pickled before predict_first
         self.__dict__.update(state)
         self._attach_bank()
 
@@ -649,7 +650,9 @@ class PushImm:
         # others are compiled in the propagation), the anchor r = r_j (a scalar
         # update per mode), then eq. (14) at the result. Without
         # predict_first, the first step after a reset updates P0 itself, the
-        # state at z(0) (the mixing left the modes in the bank).
+        # state at z(0): no process noise and no anchor that step (P0's
+        # location variance is the anchor's), and the mixing left the modes
+        # in the bank.
         if not self._first:
             bank.derivatives()
             if self._integrator == "rk4":

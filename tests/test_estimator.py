@@ -557,20 +557,23 @@ def test_push_imm_nees_inside_chi_square_bounds_over_50_runs(seed):
 
 
 @pytest.mark.parametrize("push", [42.0, -36.0])
-def test_push_imm_updating_p0_first_is_consistent_from_the_first_step(push):
+@pytest.mark.parametrize("integrator", ["taylor", "rk4"])
+def test_push_imm_updating_p0_first_is_consistent_from_the_first_step(integrator, push):
     """``predict_first=False``: ``P0`` is the state at z(0), for a push acting from z(0) on.
 
     The simulated robot (1 kHz, the paper's noise, zero torque) under a constant
     head push from t = 0, seeds 0-19: the push estimate's squared error over its
     variance, averaged over the seeds and the first 10 steps, stays below 2
-    (1 for a consistent estimate). Measured: 0.90 (42 N) and 0.77 (-36 N); the
-    default, which predicts from ``P0`` first as if the push had acted for a
-    step before z(0), 4.2 and 3.2 (step by step up to 11.3).
+    (1 for a consistent estimate). Measured: 0.90 (42 N) and 0.77 (-36 N), with
+    the Taylor step and RK4 alike; the default, which predicts from ``P0`` first
+    as if the push had acted for a step before z(0), 4.2 and 3.2 (step by step
+    up to 11.3).
     """
     from rt_balance.plant import PushProfile, SimulatedRobot
     from rt_balance.push_imm import PushImm, PushImmSettings
 
-    settings, u, ratios = PushImmSettings(predict_first=False), np.zeros(ROBOT.nu), []
+    settings = PushImmSettings(integrator=integrator, predict_first=False)
+    u, ratios = np.zeros(ROBOT.nu), []
     for seed in range(20):
         sim = SimulatedRobot(ROBOT, PushProfile.constant(push, HEAD), seed=seed)
         imm, z = PushImm(ROBOT, settings), sim.reset()
@@ -581,7 +584,9 @@ def test_push_imm_updating_p0_first_is_consistent_from_the_first_step(push):
     assert np.mean(ratios) < 2.0, np.mean(ratios)
     z0 = SimulatedRobot(ROBOT, PushProfile.constant(push, HEAD), seed=0).reset()
     imm.reset()  # a reset makes the next step a first one again
-    np.testing.assert_array_equal(imm.step(u, z0).y, PushImm(ROBOT, settings).step(u, z0).y)
+    again, fresh = imm.step(u, z0), PushImm(ROBOT, settings).step(u, z0)
+    np.testing.assert_array_equal(again.y, fresh.y)
+    np.testing.assert_array_equal(again.P_diag, fresh.P_diag)
 
 
 @pytest.mark.parametrize("kind", list(FAULTS))
