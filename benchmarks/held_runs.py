@@ -118,15 +118,6 @@ def held(job: tuple[str, tuple[str, float, float | str], int, float, bool]) -> b
     return trace.balanced
 
 
-def _label(kind: str, p: float, where: float | str) -> str:
-    at = "the head" if where == HEAD else f"{where} m"
-    if kind == "sequence":
-        return f"15/45/25 N sequence at {at}"
-    if kind == "pulse":
-        return f"{p:g} N for 0.5 s at {at}"
-    return f"{p:g} N at {at}"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sets", nargs="+", choices=list(SETS), default=["standard", "edge"])
@@ -150,16 +141,19 @@ def main() -> None:
     print(f"switch_band {band:g} N; predict_first {not args.update_first}; ", end="")
     print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
     print()
+    runs: dict[tuple[str, tuple[str, float, float | str]], list[bool]] = {}
+    for (name, case, *_), ok in zip(jobs, results, strict=True):
+        runs.setdefault((name, case), []).append(ok)
     print("| set | push | held | by seed |")
     print("|---|---|---|---|")
     for name in names:
-        total = 0
+        robot = _model(SETS[name][0])[0]
         for case in SETS[name][2]:
-            pairs = zip(jobs, results, strict=True)
-            runs = [ok for (n, c, *_), ok in pairs if n == name and c == case]
-            total += sum(runs)
-            marks = "".join("1" if ok else "0" for ok in runs)
-            print(f"| {name} | {_label(*case)} | {sum(runs)} of {len(runs)} | `{marks}` |")
+            oks = runs[name, case]
+            marks = "".join("1" if ok else "0" for ok in oks)
+            label = _profile(robot, *case).name
+            print(f"| {name} | {label} | {sum(oks)} of {len(oks)} | `{marks}` |")
+        total = sum(sum(oks) for (n, _), oks in runs.items() if n == name)
         print(f"| {name} | all | {total} of {len(SETS[name][2]) * len(seeds)} | |")
 
 

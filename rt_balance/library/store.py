@@ -35,9 +35,8 @@ family, and is not blended: its law switches at the region edge between the
 two, as in :meth:`lookup`, with a hysteresis the caller may ask for
 (``lookup(..., keep=t, band=b)``: the side of the trajectory ``t`` it used last
 is kept while ``p_hat`` lies within ``b`` newtons beyond the split and between
-the pair's pushes), so that an
-estimate that wobbles around the edge does not switch the law between two
-strategies step by step. (Extrapolating a neighbouring pair's blend up to
+the pair's pushes), so that an estimate that wobbles around the edge does not
+switch the law between two strategies step by step. (Extrapolating a neighbouring pair's blend up to
 that edge was tried: 49.2 N on Fig. 17 went from +8.4 % to +1.4 %, but at the
 head the 33.75/40 N blend extrapolated to 42 N let the foot tilt at 1.2 s with
 the push estimated, where the 40 N trajectory alone holds.) The cell's
