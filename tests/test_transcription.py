@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rt_balance.cost import lqr
-from rt_balance.robot import Robot
+from rt_balance.robot import Robot, bundled_urdf
 from rt_balance.trajopt.interior_qp import InteriorPointQp
 from rt_balance.trajopt.problem import Problem, Status
 from rt_balance.trajopt.transcription import (
@@ -47,10 +47,18 @@ def check_feasible_solution(robot, problem, res):
         assert robot.tilt_margin(res.xs[k], res.us[k], *problem.push[k]) >= -1e-8
 
 
-def test_linearised_constraints_match_finite_differences(robot):
+def _foot(lin):
+    """A linearisation's foot rows in the QP's order: the knots', then the held steps' ends'."""
+    rows = [lin.c] if lin.held is None else [lin.c, lin.held.c]
+    return np.concatenate([c.ravel() for c in rows])
+
+
+@pytest.mark.parametrize("held_rows", [False, True])
+def test_linearised_constraints_match_finite_differences(robot, held_rows):
     """The sparse QP rows (fixed pattern, values written in place) are the true Jacobians."""
     rng = np.random.default_rng(1)
-    problem = Problem.build(robot, np.array([0.05, -0.1, 0.3, -0.2]), (25.0, 0.4), 6)
+    x0, push = np.array([0.05, -0.1, 0.3, -0.2]), (25.0, 0.4)
+    problem = Problem.build(robot, x0, push, 6, held_rows=held_rows)
     tr = _Transcription(problem)
     z = tr.pack(
         problem.x0 + 0.05 * rng.normal(size=(7, robot.nx)), 5.0 * rng.normal(size=(6, robot.nu))
@@ -65,7 +73,7 @@ def test_linearised_constraints_match_finite_differences(robot):
         hi, lo = tr.linearise(z + dz), tr.linearise(z - dz)
         d_defect = ((hi.xs[1:] - hi.f) - (lo.xs[1:] - lo.f)).ravel() / (2 * eps)
         np.testing.assert_allclose(A_eq[:, j], d_defect, atol=1e-6)
-        np.testing.assert_allclose(C[tr.n :, j], ((hi.c - lo.c).ravel()) / (2 * eps), atol=1e-5)
+        np.testing.assert_allclose(C[tr.n :, j], (_foot(hi) - _foot(lo)) / (2 * eps), atol=1e-5)
         np.testing.assert_allclose(C[: tr.n, j], np.eye(tr.n)[:, j])
     # The QP's linear term is the cost gradient: compare with finite differences of J.
     for j in rng.choice(tr.n, 8, replace=False):
@@ -73,6 +81,27 @@ def test_linearised_constraints_match_finite_differences(robot):
         dz[j] = eps
         fd = (tr.linearise(z + dz).cost - tr.linearise(z - dz).cost) / (2 * eps)
         assert tr.gradient(z)[j] == pytest.approx(fd, rel=1e-6, abs=1e-6)
+
+
+def test_held_rows_keep_the_foot_flat_to_the_end_of_every_held_step():
+    """With held_rows the optimum's centre of pressure stays on the sole at each step's end.
+
+    The three-link human under 30 N at the head: the optimum with the rows at
+    the knots only puts the centre of pressure past the sole by the end of a
+    held step (the rows there off by more than 1 N m); with held_rows it meets
+    them, checked by the robot's own tilt margin at ``(x_{k+1}, u_k)``.
+    """
+    three = Robot.from_urdf(bundled_urdf("three_link_human"))
+    x0, push = np.zeros(three.nx), (30.0, three.head)
+    knots = solve_sqp(Problem.build(three, x0, push, 300))
+    held = Problem.build(three, x0, push, 300, held_rows=True)
+    res = solve_sqp(held)
+    check_feasible_solution(three, held, res)
+    assert held.violation(knots.xs, knots.us)["held_foot"] > 1.0
+    assert res.violation["held_foot"] <= LIMIT_TOL
+    for k in range(held.N):
+        assert three.tilt_margin(res.xs[k + 1], res.us[k], *held.push[k]) >= -1e-8
+    assert res.cost >= knots.cost  # a tighter problem
 
 
 def test_head_push_42_converges_to_equilibrium(robot, head42):

@@ -11,6 +11,16 @@ Notation (N knots of T seconds, the robot's sizes nx, nu)::
 The foot rows are the path constraints :meth:`Problem.path` evaluates at each
 knot (x_k, u_k, push_k), written ``c(x, u) <= 0``; they are the same limits the
 torque QP enforces at run time, so every optimal trajectory can be executed.
+
+The robot holds u_k for the whole step while its state moves to x_{k+1}, and
+the centre of pressure moves with it: at the knots only, the rows let a plan
+put it on the toe at x_k and past it by the step's end (by 8-22 mm on the
+paper's robot's optima for 55-66 N at the head; on the three-link human the
+optimal controller tilts the foot within its first step from 45 N on). With
+``held_rows`` the same rows hold at the end of each held step too,
+``c(x_{k+1}, u_k) <= 0`` under push_k (:meth:`Problem.held_foot`): the limits
+of a robot whose torque is held for T, which the simulated robot's fall test
+applies (the SQP enforces them; the DDP does not yet).
 """
 
 from __future__ import annotations
@@ -92,6 +102,8 @@ class Problem:
             the 50 N head-push optimum bends the hip to within 1e-4 rad of its
             limit, and the library controller following it on the 1 kHz plant
             passes the limit by a few milliradians.
+        held_rows: The foot rows hold at the end of each held step too,
+            ``c(x_{k+1}, u_k) <= 0`` (module docstring).
     """
 
     robot: Robot
@@ -103,6 +115,7 @@ class Problem:
     P: np.ndarray
     cop_margin: float = COP_MARGIN
     angle_margin: float = 0.0
+    held_rows: bool = False
     x_lower: np.ndarray = field(init=False)
     x_upper: np.ndarray = field(init=False)
     u_max: np.ndarray = field(init=False)
@@ -141,6 +154,7 @@ class Problem:
         cost: Cost | None = None,
         cop_margin: float = COP_MARGIN,
         angle_margin: float = 0.0,
+        held_rows: bool = False,
     ) -> Problem:
         """Set up the problem, checking its input.
 
@@ -153,6 +167,7 @@ class Problem:
             cost: The criterion (default: the paper's, Q = I, R = I).
             cop_margin: CoP margin from each sole edge [m].
             angle_margin: Margin from each joint-angle limit [rad].
+            held_rows: The foot rows at the end of each held step too.
 
         Raises:
             ValueError: A shape, a non-finite value or a push off the link.
@@ -182,7 +197,16 @@ class Problem:
         p_last, r_last = profile[-1]
         P = lqr(robot, cache[(float(p_last), float(r_last))], cost).P
         problem = cls(
-            robot, x0, profile, cost, np.array(x_d), np.array(u_d), P, cop_margin, angle_margin
+            robot,
+            x0,
+            profile,
+            cost,
+            np.array(x_d),
+            np.array(u_d),
+            P,
+            cop_margin,
+            angle_margin,
+            held_rows,
         )
         for a in (problem.x0, problem.push, problem.x_d, problem.u_d, problem.P):
             a.flags.writeable = False
@@ -240,11 +264,22 @@ class Problem:
         cx, cu = self.foot_jacobians(d.dx, d.du)
         return PathConstraints(self.foot_values(u, d.f), cx, cu)
 
+    def held_foot(self, xs: np.ndarray, us: np.ndarray) -> PathConstraints:
+        """The foot rows at the end of each held step, ``c(x_{k+1}, u_k)`` under push_k.
+
+        From xs (N+1, nx) and us (N, nu): ``c`` (N, 3), ``cx`` (N, 3, nx) over
+        x_{k+1}, ``cu`` (N, 3, nu) over u_k.
+        """
+        d = self.robot.trajectory_derivatives(xs[1:], us, self.push)
+        cx, cu = self.foot_jacobians(d.force_x, d.force_u)
+        return PathConstraints(self.foot_values(us, d.force), cx, cu)
+
     def violation(self, xs: np.ndarray, us: np.ndarray) -> dict[str, float]:
         """Largest violation of each constraint family along a trajectory (0 when met).
 
         Keys: ``dynamics`` [state units], ``torque`` [N m], ``angle`` [rad],
-        ``velocity`` [rad/s], ``foot`` [N m or N].
+        ``velocity`` [rad/s], ``foot`` [N m or N]; with :attr:`held_rows`,
+        ``held_foot`` (the rows at the end of each held step).
         """
         nq = self.robot.nq
         d = self.robot.trajectory_derivatives(xs[: self.N], us, self.push)
@@ -253,13 +288,16 @@ class Problem:
         torque = float(np.maximum(np.abs(us) - self.u_max, 0.0).max())
         over = np.maximum(xs[1:] - self.x_upper, self.x_lower - xs[1:]).clip(min=0.0)
         foot = float(self.foot_values(us, force).max())
-        return {
+        out = {
             "dynamics": dyn,
             "torque": torque,
             "angle": float(over[:, :nq].max()),
             "velocity": float(over[:, nq:].max()),
             "foot": max(foot, 0.0),
         }
+        if self.held_rows:
+            out["held_foot"] = max(float(self.held_foot(xs, us).c.max()), 0.0)
+        return out
 
 
 @dataclass

@@ -8,6 +8,7 @@ Notation (N knots, the robot's sizes nx, nu, m = nu + nx)::
     subject to d_k = x_{k+1} - f(x_k, u_k, p_k, r_k) = 0      eq. (2), k = 0..N-1
                -u_max <= u_k <= u_max,  x_lower <= x_k <= x_upper  (k = 1..N)
                c(x_k, u_k) <= 0                               foot rows, Problem.path
+               c(x_{k+1}, u_k) <= 0    with Problem.held_rows: at the held step's end
 
 Each SQP iteration linearises the defects and the foot rows (one
 ``Robot.trajectory_derivatives`` call) at the current z and solves one sparse QP in
@@ -46,7 +47,7 @@ import proxsuite
 import scipy.sparse as sp
 
 from rt_balance.trajopt.interior_qp import InteriorPointQp
-from rt_balance.trajopt.problem import Problem, Status, TrajectoryResult
+from rt_balance.trajopt.problem import PathConstraints, Problem, Status, TrajectoryResult
 
 __all__ = ["solve_sqp"]
 
@@ -97,6 +98,8 @@ class _Linearisation:
         xs: (N+1, nx) states (x_0 fixed). us: (N, nu) torques.
         f: (N, nx) f(x_k, u_k). A: (N, nx, nx) df/dx. B: (N, nx, nu) df/du.
         c: (N, 3) foot rows. cx: (N, 3, nx). cu: (N, 3, nu).
+        held: the rows at the end of each held step (:meth:`Problem.held_foot`:
+            over x_{k+1} and u_k), or None without :attr:`Problem.held_rows`.
         cost: J(z). violation: l1 norm of the defects, the foot and the box excess.
         worst: the largest single violation (inf-norm over all of them).
     """
@@ -109,6 +112,7 @@ class _Linearisation:
     c: np.ndarray
     cx: np.ndarray
     cu: np.ndarray
+    held: PathConstraints | None
     cost: float
     violation: float
     worst: float
@@ -168,18 +172,30 @@ class _Transcription:
         self._a_vals = np.empty(self._a_perm.size)
         self._a_vals[: N * nx] = 1.0
 
-        # Inequality rows: every variable's box, then the foot rows of each knot.
+        # Inequality rows: every variable's box, then the foot rows of each knot
+        # over (u_k, x_k), then (held_rows) those at the end of its step over
+        # (u_k, x_{k+1}).
         nr = self.n_rows
+        blocks = 2 if problem.held_rows else 1
+        self.n_foot = blocks * N * nr
         fr = self.n + k[:, None] * nr + np.arange(nr)  # (N, nr)
-        cu_r = np.broadcast_to(fr[:, :, None], (N, nr, nu)).ravel()
-        cu_c = np.broadcast_to(u_col[:, None, :], (N, nr, nu)).ravel()
-        cx_r = np.broadcast_to(fr[1:, :, None], (N - 1, nr, nx)).ravel()
-        cx_c = np.broadcast_to(x_col[:-1, None, :], (N - 1, nr, nx)).ravel()
+        f_rows = [np.broadcast_to(fr[:, :, None], (N, nr, nu))]
+        f_cols = [np.broadcast_to(u_col[:, None, :], (N, nr, nu))]
+        f_rows.append(np.broadcast_to(fr[1:, :, None], (N - 1, nr, nx)))
+        f_cols.append(np.broadcast_to(x_col[:-1, None, :], (N - 1, nr, nx)))
+        if problem.held_rows:
+            hr = fr + N * nr
+            f_rows.append(np.broadcast_to(hr[:, :, None], (N, nr, nu)))
+            f_cols.append(np.broadcast_to(u_col[:, None, :], (N, nr, nu)))
+            f_rows.append(np.broadcast_to(hr[:, :, None], (N, nr, nx)))
+            f_cols.append(np.broadcast_to(x_col[:, None, :], (N, nr, nx)))
+        f_r = np.concatenate([a.ravel() for a in f_rows])
+        f_c = np.concatenate([a.ravel() for a in f_cols])
         diag = np.arange(self.n)
         self.C, self._c_perm = _pattern(
-            np.concatenate((diag, cu_r, cx_r)),
-            np.concatenate((diag, cu_c, cx_c)),
-            (self.n + N * nr, self.n),
+            np.concatenate((diag, f_r)),
+            np.concatenate((diag, f_c)),
+            (self.n + self.n_foot, self.n),
         )
         self._c_vals = np.empty(self._c_perm.size)
         self._c_vals[: self.n] = 1.0
@@ -188,8 +204,8 @@ class _Transcription:
         lower[:, :nu], upper[:, :nu] = -problem.u_max, problem.u_max
         lower[:, nu:], upper[:, nu:] = problem.x_lower, problem.x_upper
         self.z_lower, self.z_upper = lower.ravel(), upper.ravel()
-        self.l = np.concatenate((self.z_lower, np.full(N * nr, -np.inf)))
-        self.u = np.concatenate((self.z_upper, np.zeros(N * nr)))
+        self.l = np.concatenate((self.z_lower, np.full(self.n_foot, -np.inf)))
+        self.u = np.concatenate((self.z_upper, np.zeros(self.n_foot)))
 
         # The interior point works in the KKT order (u_k, y_k, x_{k+1}) knot by knot.
         block = m + nx
@@ -205,12 +221,12 @@ class _Transcription:
             H_coo.col,
             e_rows,
             e_cols,
-            np.concatenate((cu_r, cx_r)) - self.n,
-            np.concatenate((cu_c, cx_c)),
+            f_r - self.n,
+            f_c,
             var_order.ravel(),
             eq_order.ravel(),
         )
-        self.qp = proxsuite.proxqp.sparse.QP(self.n, N * nx, self.n + N * nr)
+        self.qp = proxsuite.proxqp.sparse.QP(self.n, N * nx, self.n + self.n_foot)
         s = self.qp.settings
         s.eps_abs = _QP_EPS
         s.eps_rel = 0.0
@@ -250,17 +266,19 @@ class _Transcription:
         f, A, B = d.x_next, d.fx, d.fu
         c = problem.foot_values(us, d.force)
         cx, cu = problem.foot_jacobians(d.force_x, d.force_u)
-        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(c))):
+        held = problem.held_foot(xs, us) if problem.held_rows else None
+        rows = c if held is None else np.concatenate((c, held.c))
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(rows))):
             return None
         defects = np.abs(xs[1:] - f)
-        foot = np.maximum(c, 0.0)
+        foot = np.maximum(rows, 0.0)
         box = np.maximum(np.maximum(z - self.z_upper, self.z_lower - z), 0.0)
         cost = problem.total_cost(xs, us)
         violation = float(defects.sum() + foot.sum() + box.sum())
         worst = float(max(defects.max(), foot.max(), box.max()))
         if not (math.isfinite(cost) and math.isfinite(violation)):
             return None
-        return _Linearisation(xs, us, f, A, B, c, cx, cu, cost, violation, worst)
+        return _Linearisation(xs, us, f, A, B, c, cx, cu, held, cost, violation, worst)
 
     def gradient(self, z: np.ndarray) -> np.ndarray:
         """Gradient (N m,) of the cost J at z."""
@@ -285,11 +303,14 @@ class _Transcription:
         self._a_vals[N * nx : N * nx + lin.B.size] = -lin.B.ravel()
         self._a_vals[N * nx + lin.B.size :] = -lin.A[1:].ravel()
         self.A_eq.data[:] = self._a_vals[self._a_perm]
-        self._c_vals[self.n : self.n + lin.cu.size] = lin.cu.ravel()
-        self._c_vals[self.n + lin.cu.size :] = lin.cx[1:].ravel()
+        parts, values = [lin.cu, lin.cx[1:]], [lin.c]
+        if lin.held is not None:
+            parts += [lin.held.cu, lin.held.cx]
+            values.append(lin.held.c)
+        self._c_vals[self.n :] = np.concatenate([a.ravel() for a in parts])
         self.C.data[:] = self._c_vals[self._c_perm]
         b = self.A_eq @ z - (lin.xs[1:] - lin.f).ravel()
-        self.u[self.n :] = (self.C @ z)[self.n :] - lin.c.ravel()
+        self.u[self.n :] = (self.C @ z)[self.n :] - np.concatenate([a.ravel() for a in values])
         ipm = self.ipm.solve(
             self._h_vals,
             self.g,
@@ -507,6 +528,7 @@ def _scaled(problem: Problem, fraction: float) -> Problem:
         cost=problem.cost,
         cop_margin=problem.cop_margin,
         angle_margin=problem.angle_margin,
+        held_rows=problem.held_rows,
     )
 
 
