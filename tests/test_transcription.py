@@ -57,8 +57,8 @@ def _foot(lin):
 def test_linearised_constraints_match_finite_differences(robot, held_rows):
     """The sparse QP rows (fixed pattern, values written in place) are the true Jacobians."""
     rng = np.random.default_rng(1)
-    x0, push = np.array([0.05, -0.1, 0.3, -0.2]), (25.0, 0.4)
-    problem = Problem.build(robot, x0, push, 6, held_rows=held_rows)
+    x0, push = np.array([0.05, -0.1, 0.3, -0.2]), np.array([[25.0, 0.4]] * 3 + [[-10.0, 0.6]] * 3)
+    problem = Problem.build(robot, x0, push, held_rows=held_rows)
     tr = _Transcription(problem)
     z = tr.pack(
         problem.x0 + 0.05 * rng.normal(size=(7, robot.nx)), 5.0 * rng.normal(size=(6, robot.nu))
@@ -81,6 +81,21 @@ def test_linearised_constraints_match_finite_differences(robot, held_rows):
         dz[j] = eps
         fd = (tr.linearise(z + dz).cost - tr.linearise(z - dz).cost) / (2 * eps)
         assert tr.gradient(z)[j] == pytest.approx(fd, rel=1e-6, abs=1e-6)
+
+
+def test_held_rows_are_each_steps_end_under_its_own_push(robot):
+    """Row k of Problem.held_foot is the foot at (x_{k+1}, u_k) under push_k, across a change."""
+    rng = np.random.default_rng(2)
+    push = np.array([[25.0, 0.4]] * 3 + [[-10.0, 0.6]] * 3)
+    problem = Problem.build(robot, np.zeros(robot.nx), push, held_rows=True)
+    xs, us = 0.05 * rng.normal(size=(7, robot.nx)), 5.0 * rng.normal(size=(6, robot.nu))
+    held = problem.held_foot(xs, us)
+    for k in range(problem.N):
+        force = robot.ankle_force(xs[k + 1], us[k], *push[k])
+        np.testing.assert_allclose(held.c[k], problem.foot_values(us[k], force), atol=1e-9)
+    assert not np.allclose(
+        held.c[2], problem.foot_values(us[2], robot.ankle_force(xs[3], us[2], *push[3]))
+    )
 
 
 def test_held_rows_keep_the_foot_flat_to_the_end_of_every_held_step():

@@ -1156,12 +1156,16 @@ def solve_ddp(
         met (foot rows to ``foot_tol``, the state box to ``state_tol``).
 
     Raises:
-        ValueError: An initial guess of the wrong shape or not finite.
+        ValueError: An initial guess of the wrong shape or not finite, or a
+            problem with :attr:`Problem.held_rows` (the DDP's knot QPs hold the
+            foot rows at the knots only).
     """
     start = time.perf_counter()
     settings = settings or DdpSettings()
     if max_iter < 1 or not tol > 0.0:
         raise ValueError(f"max_iter must be >= 1 and tol > 0, got {max_iter} and {tol}.")
+    if problem.held_rows:
+        raise ValueError("the DDP does not enforce the held rows; solve_sqp does.")
     us0, xs0, K0 = _check_initial(problem, us_init, xs_init, K_init)
     ddp = _Ddp(problem, settings)
     if multipliers is not None and np.shape(multipliers["lam_foot"]) == ddp.lam_foot.shape:

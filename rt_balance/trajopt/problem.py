@@ -18,9 +18,10 @@ put it on the toe at x_k and past it by the step's end (by 8-22 mm on the
 paper's robot's optima for 55-66 N at the head; on the three-link human the
 optimal controller tilts the foot within its first step from 45 N on). With
 ``held_rows`` the same rows hold at the end of each held step too,
-``c(x_{k+1}, u_k) <= 0`` under push_k (:meth:`Problem.held_foot`): the limits
-of a robot whose torque is held for T, which the simulated robot's fall test
-applies (the SQP enforces them; the DDP does not yet).
+``c(x_{k+1}, u_k) <= 0`` under push_k (:meth:`Problem.held_foot`), so both
+ends of each held step keep the foot flat (the simulated robot's fall test
+looks every 1 ms along the step as well; the SQP enforces these rows, the DDP
+does not yet).
 """
 
 from __future__ import annotations
@@ -267,8 +268,9 @@ class Problem:
     def held_foot(self, xs: np.ndarray, us: np.ndarray) -> PathConstraints:
         """The foot rows at the end of each held step, ``c(x_{k+1}, u_k)`` under push_k.
 
-        From xs (N+1, nx) and us (N, nu): ``c`` (N, 3), ``cx`` (N, 3, nx) over
-        x_{k+1}, ``cu`` (N, 3, nu) over u_k.
+        From xs (N+1, nx) and us (N, nu): ``c`` (N, 3) [N m, N m, N] as
+        :meth:`foot_values`, ``cx`` (N, 3, nx) over x_{k+1}, ``cu`` (N, 3, nu)
+        over u_k.
         """
         d = self.robot.trajectory_derivatives(xs[1:], us, self.push)
         cx, cu = self.foot_jacobians(d.force_x, d.force_u)
@@ -279,7 +281,7 @@ class Problem:
 
         Keys: ``dynamics`` [state units], ``torque`` [N m], ``angle`` [rad],
         ``velocity`` [rad/s], ``foot`` [N m or N]; with :attr:`held_rows`,
-        ``held_foot`` (the rows at the end of each held step).
+        ``held_foot`` [N m or N] (the rows at the end of each held step).
         """
         nq = self.robot.nq
         d = self.robot.trajectory_derivatives(xs[: self.N], us, self.push)

@@ -176,8 +176,7 @@ class _Transcription:
         # over (u_k, x_k), then (held_rows) those at the end of its step over
         # (u_k, x_{k+1}).
         nr = self.n_rows
-        blocks = 2 if problem.held_rows else 1
-        self.n_foot = blocks * N * nr
+        self.n_foot = (2 if problem.held_rows else 1) * N * nr
         fr = self.n + k[:, None] * nr + np.arange(nr)  # (N, nr)
         f_rows = [np.broadcast_to(fr[:, :, None], (N, nr, nu))]
         f_cols = [np.broadcast_to(u_col[:, None, :], (N, nr, nu))]
