@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from rt_balance.robot import Robot
+from rt_balance.robot import Robot, bundled_urdf
 from rt_balance.trajopt.limits import max_recoverable_push, push_profile
 from rt_balance.trajopt.optimal import optimal_trajectory
 from rt_balance.trajopt.problem import Problem, Status
+from rt_balance.trajopt.transcription import solve_sqp
 
 HORIZON = 150
 
@@ -136,6 +137,29 @@ def test_max_recoverable_push_is_a_sharp_boundary(robot):
     assert_meets_limits(robot, at, np.zeros(4))
     above = solve(limit + tol, at)
     assert not above.feasible
+
+
+@pytest.mark.slow
+def test_held_rows_limit_the_three_link_human_below_its_knot_limit():
+    """Judged with the foot flat at each held step's end too, the limit falls well below.
+
+    The three-link human's knot optima for large head pushes put the centre of
+    pressure past the toe by the end of a held step; the held limit (a lower
+    bound, its every verdict a trajectory) is far below the knot rows' limit,
+    and a trajectory meeting the held rows exists there: the held SQP from the
+    knot optimum, judged here by the robot's own tilt margin at each step's end.
+    """
+    three = Robot.from_urdf(bundled_urdf("three_link_human"))
+    tol, horizon = 4.0, 80
+    knot = max_recoverable_push(three, three.head, tol=tol, horizon=horizon)
+    held = max_recoverable_push(three, three.head, tol=tol, horizon=horizon, held_rows=True)
+    assert 20.0 < held < knot - 10.0, (held, knot)
+    x0, push = np.zeros(three.nx), (held, three.head)
+    start = optimal_trajectory(three, x0, push, horizon)
+    res = solve_sqp(Problem.build(three, x0, push, horizon, held_rows=True), start.xs, start.us)
+    assert max(res.violation.values()) <= 1e-6, res.violation
+    for k in range(horizon):
+        assert three.tilt_margin(res.xs[k + 1], res.us[k], held, three.head) >= -1e-8
 
 
 @pytest.mark.parametrize(

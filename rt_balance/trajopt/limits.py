@@ -4,6 +4,15 @@ For a push profile (constant, or a pulse of a given duration) at location r, the
 largest magnitude from which the robot can recover at all, i.e. for which an
 optimal trajectory meeting every limit exists (:func:`optimal_trajectory` reports
 FEASIBLE). Found by bracketing (doubling) and then bisection on the magnitude.
+
+With ``held_rows`` the question is the simulated robot's: the foot must stay
+flat at the end of each held 10 ms step as well (:attr:`Problem.held_rows`).
+The DDP does not enforce those rows, so each magnitude is judged by the SQP
+with them, started from the knot rows' optimum of the same push and from the
+nearest trajectory already found to meet them: a magnitude is held-feasible
+when one of those solves meets every limit. Every such verdict is a
+trajectory, so the result is a lower bound of the held limit (the SQP can fail
+where a trajectory exists), and the knot rows' limit an upper bound.
 """
 
 from __future__ import annotations
@@ -15,7 +24,8 @@ import numpy as np
 
 from rt_balance.robot import Robot
 from rt_balance.trajopt.optimal import optimal_trajectory
-from rt_balance.trajopt.problem import DEFAULT_HORIZON, TrajectoryResult
+from rt_balance.trajopt.problem import DEFAULT_HORIZON, Problem, TrajectoryResult
+from rt_balance.trajopt.transcription import solve_sqp
 
 __all__ = ["max_recoverable_push", "push_profile"]
 
@@ -26,6 +36,10 @@ _FIRST_GUESS = 20.0
 
 _MAX_PUSH = 2000.0
 """Magnitude beyond which the bracketing gives up [N]."""
+
+_HELD_TOL = 1e-6
+"""Violation [state, torque and foot-row units] the held-row SQP must reach: the DDP's
+``foot_tol``."""
 
 
 def push_profile(
@@ -47,6 +61,7 @@ def max_recoverable_push(
     duration: float | None = None,
     tol: float = 0.5,
     horizon: int = DEFAULT_HORIZON,
+    held_rows: bool = False,
 ) -> float:
     """Largest push magnitude [N] at r from which an optimal trajectory recovers.
 
@@ -63,10 +78,13 @@ def max_recoverable_push(
         duration: Pulse length [s], or None for a constant push.
         tol: Width of the final bracket [N].
         horizon: Knots of each optimal-control problem.
+        held_rows: Judge by the foot rows at the end of each held step too
+            (module docstring): the result is then a lower bound.
 
     Returns:
         The largest feasible magnitude found, signed by ``direction`` [N] (the
-        true limit lies within ``tol`` above it).
+        true limit lies within ``tol`` above it; with ``held_rows``, at or
+        above it).
 
     Raises:
         ValueError: Bad direction, duration, tolerance or location, or no
@@ -81,19 +99,30 @@ def max_recoverable_push(
     robot.check_push(0.0, r)
     x0 = np.zeros(robot.nx)
     solved: dict[float, TrajectoryResult] = {}
+    held: dict[float, TrajectoryResult] = {}
 
     def feasible(p: float) -> bool:
         profile = push_profile(robot, direction * p, r, duration, horizon)
         res = None
         if solved:
-            near = solved[min(solved, key=lambda q: abs(q - p))]
-            res = optimal_trajectory(robot, x0, profile, warm_start=near)
+            res = optimal_trajectory(robot, x0, profile, warm_start=_nearest(solved, p))
         if res is None or not res.feasible:
             res = optimal_trajectory(robot, x0, profile)
         log.info("push %+.3f N at r = %.3f m: %s (%s)", direction * p, r, res.status, res.message)
         if res.feasible:
             solved[p] = res
-        return res.feasible
+        if not (held_rows and res.feasible):
+            return res.feasible
+        problem = Problem.build(robot, x0, profile, held_rows=True)
+        for start in (res, *([_nearest(held, p)] if held else [])):
+            # From a guess near the answer: the continuation's cold stages, minutes
+            # of proxsuite near the limit, would find nothing the guess does not.
+            sqp = solve_sqp(problem, start.xs, start.us, tol=_HELD_TOL, continuation=False)
+            log.info("  held rows from the %s: %s (%s)", start.solver, sqp.status, sqp.message)
+            if max(sqp.violation.values()) <= _HELD_TOL:
+                held[p] = sqp
+                return True
+        return False
 
     if not feasible(0.0):
         raise ValueError("not even the zero push has a feasible trajectory.")
@@ -111,3 +140,8 @@ def max_recoverable_push(
             hi = mid
         log.info("largest recoverable push in [%.3f, %.3f] N", lo, hi)
     return direction * lo
+
+
+def _nearest(solved: dict[float, TrajectoryResult], p: float) -> TrajectoryResult:
+    """The solution in ``solved`` (keyed by push magnitude [N]) whose push is nearest p."""
+    return solved[min(solved, key=lambda q: abs(q - p))]

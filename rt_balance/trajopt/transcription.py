@@ -387,6 +387,7 @@ def solve_sqp(
     max_iter: int = 100,
     tol: float = 1e-8,
     rtol: float = 1e-6,
+    continuation: bool = True,
 ) -> TrajectoryResult:
     """Solve the balance problem by SQP on its multiple-shooting transcription.
 
@@ -408,6 +409,9 @@ def solve_sqp(
             times the cost. Gauss-Newton ignores the dynamics' curvature weighted
             by their (large) multipliers, so it converges linearly; the DDP that
             refines the trajectory finishes the job.
+        continuation: Approach a failed solve by the continuation below (False:
+            the first verdict stands; for a guess near the answer, where the
+            continuation's cold stages cost more than they can find).
 
     Returns:
         The trajectory with ``solver="sqp"`` and ``K`` all zeros. Its status is
@@ -435,7 +439,7 @@ def solve_sqp(
     xs, us = _guess(problem, xs, us)
     res = _sqp(problem, xs, us, max_iter, tol, rtol)
     stuck = res.status is Status.MAX_ITERATIONS and max(res.violation.values()) > tol
-    if stuck or res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE):
+    if continuation and (stuck or res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE)):
         res = _continuation(problem, res, max_iter, tol, rtol)
     worst = max(res.violation.values())
     if res.status is Status.MAX_ITERATIONS and worst > tol:
