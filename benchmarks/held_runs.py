@@ -17,7 +17,8 @@ standing at the end.
 
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
 [--switch-band 0] (the library controller's ``switch_band`` [N]) [--update-first]
-(the estimator's ``PushImmSettings(predict_first=False)``); the README's
+(the estimator's ``PushImmSettings(predict_first=False)``) [--library FILE] (a
+library file of the paper's robot instead of its default); the README's
 three-link count is ``--sets three_link --seeds 0 12``. A default library not
 in the cache is built first, in this process.
 """
@@ -85,13 +86,16 @@ SETS: dict[str, tuple[str, float, list[tuple[str, float, float | str]]]] = {
 """Each set: the model, the runs' length [s] and its cases (kind, push [N], location [m])."""
 
 _MODELS: dict[str, tuple[rb.Robot, TrajectoryLibrary]] = {}
-"""Each worker's robots and default libraries, loaded once."""
+"""Each worker's robots and libraries, loaded once (before the pool: its workers inherit them)."""
 
 
-def _model(name: str) -> tuple[rb.Robot, TrajectoryLibrary]:
+def _model(name: str, library: str | None = None) -> tuple[rb.Robot, TrajectoryLibrary]:
     if name not in _MODELS:
         robot = rb.Robot.paper() if name == "paper" else rb.Robot.from_urdf(bundled_urdf(name))
-        _MODELS[name] = (robot, TrajectoryLibrary.default(robot))
+        if library is not None and name == "paper":
+            _MODELS[name] = (robot, TrajectoryLibrary.load(library, robot))
+        else:
+            _MODELS[name] = (robot, TrajectoryLibrary.default(robot))
     return _MODELS[name]
 
 
@@ -125,12 +129,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--switch-band", type=float, default=0.0, metavar="N")
     parser.add_argument("--update-first", action="store_true")
+    parser.add_argument("--library", metavar="FILE", help="the paper's robot's library file")
     args = parser.parse_args()
     if not args.switch_band >= 0.0:
         parser.error("--switch-band must be a non-negative push [N].")
     names = list(dict.fromkeys(args.sets))
     for name in names:  # loaded (or built) here: the pool's workers inherit them
-        _model(SETS[name][0])
+        _model(SETS[name][0], args.library)
     seeds, band = range(*args.seeds), args.switch_band
     sets = [(name, case) for name in names for case in SETS[name][2]]
     jobs = [(name, case, seed, band, args.update_first) for name, case in sets for seed in seeds]
@@ -139,6 +144,7 @@ def main() -> None:
         results = pool.map(held, jobs, chunksize=1)
     print(f"machine: {machine()}; seeds {seeds.start}-{seeds.stop - 1}; ", end="")
     print(f"switch_band {band:g} N; predict_first {not args.update_first}; ", end="")
+    print(f"library {args.library or 'default'}; ", end="")
     print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
     print()
     runs: dict[tuple[str, tuple[str, float, float | str]], list[bool]] = {}
