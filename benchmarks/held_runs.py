@@ -108,11 +108,11 @@ def _profile(robot: rb.Robot, kind: str, p: float, where: float | str) -> PushPr
     return PushProfile.constant(p, r)
 
 
-def held(job: tuple[str, tuple[str, float, float | str], int, float, bool]) -> bool:
+def held(job: tuple[str, tuple[str, float, float | str], int, float, bool, str | None]) -> bool:
     """Whether one run of a set's case on one seed stands to the end."""
-    name, (kind, p, where), seed, band, update_first = job
+    name, (kind, p, where), seed, band, update_first, library_file = job
     model, duration, _ = SETS[name]
-    robot, library = _model(model)
+    robot, library = _model(model, library_file)
     if kind == "sequence":
         duration = 6.5
     push = _profile(robot, kind, p, where)
@@ -138,7 +138,11 @@ def main() -> None:
         _model(SETS[name][0], args.library)
     seeds, band = range(*args.seeds), args.switch_band
     sets = [(name, case) for name in names for case in SETS[name][2]]
-    jobs = [(name, case, seed, band, args.update_first) for name, case in sets for seed in seeds]
+    jobs = [
+        (name, case, seed, band, args.update_first, args.library)
+        for name, case in sets
+        for seed in seeds
+    ]
     t0 = time.perf_counter()
     with Pool(args.workers) as pool:
         results = pool.map(held, jobs, chunksize=1)

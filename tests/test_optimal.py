@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 
 from rt_balance.robot import Robot, bundled_urdf
-from rt_balance.trajopt.limits import max_recoverable_push, push_profile
+from rt_balance.trajopt.limits import _largest_recoverable, max_recoverable_push, push_profile
 from rt_balance.trajopt.optimal import optimal_trajectory
 from rt_balance.trajopt.problem import Problem, Status
-from rt_balance.trajopt.transcription import solve_sqp
 
 HORIZON = 150
 
@@ -152,13 +151,13 @@ def test_held_rows_limit_the_three_link_human_below_its_knot_limit():
     three = Robot.from_urdf(bundled_urdf("three_link_human"))
     tol, horizon = 4.0, 80
     knot = max_recoverable_push(three, three.head, tol=tol, horizon=horizon)
-    held = max_recoverable_push(three, three.head, tol=tol, horizon=horizon, held_rows=True)
+    held, res = _largest_recoverable(three, three.head, 1, None, tol, horizon, True)
     assert 20.0 < held < knot - 10.0, (held, knot)
-    x0, push = np.zeros(three.nx), (held, three.head)
-    start = optimal_trajectory(three, x0, push, horizon)
-    res = solve_sqp(Problem.build(three, x0, push, horizon, held_rows=True), start.xs, start.us)
-    assert max(res.violation.values()) <= 1e-6, res.violation
+    problem = Problem.build(three, np.zeros(three.nx), (held, three.head), horizon, held_rows=True)
+    np.testing.assert_array_equal(res.push, problem.push)
+    assert max(problem.violation(res.xs, res.us).values()) <= 1e-6
     for k in range(horizon):
+        assert three.tilt_margin(res.xs[k], res.us[k], held, three.head) >= -1e-8
         assert three.tilt_margin(res.xs[k + 1], res.us[k], held, three.head) >= -1e-8
 
 

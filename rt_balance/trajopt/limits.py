@@ -38,8 +38,9 @@ _MAX_PUSH = 2000.0
 """Magnitude beyond which the bracketing gives up [N]."""
 
 _HELD_TOL = 1e-6
-"""Violation [state, torque and foot-row units] the held-row SQP must reach: the DDP's
-``foot_tol``."""
+"""Largest violation [state, torque and foot-row units] of a held-row SQP solution
+judged feasible: the DDP's ``foot_tol``, here on every family (the DDP accepts 1e-5
+on the state box)."""
 
 
 def push_profile(
@@ -97,6 +98,24 @@ def max_recoverable_push(
     if not (math.isfinite(tol) and tol > 0.0):
         raise ValueError(f"tol must be a positive force [N], got {tol}.")
     robot.check_push(0.0, r)
+    return _largest_recoverable(robot, r, direction, duration, tol, horizon, held_rows)[0]
+
+
+def _largest_recoverable(
+    robot: Robot,
+    r: float,
+    direction: int,
+    duration: float | None,
+    tol: float,
+    horizon: int,
+    held_rows: bool,
+) -> tuple[float, TrajectoryResult]:
+    """:func:`max_recoverable_push` on checked arguments, and its witness.
+
+    Returns:
+        The signed limit [N] and the trajectory found feasible there (with
+        ``held_rows``, the held SQP's: it meets the held rows).
+    """
     x0 = np.zeros(robot.nx)
     solved: dict[float, TrajectoryResult] = {}
     held: dict[float, TrajectoryResult] = {}
@@ -125,13 +144,15 @@ def max_recoverable_push(
         return False
 
     if not feasible(0.0):
-        raise ValueError("not even the zero push has a feasible trajectory.")
+        rows = " with the held rows" if held_rows else ""
+        raise ValueError(f"not even the zero push has a feasible trajectory{rows}.")
+    found = held if held_rows else solved
     lo, hi = 0.0, _FIRST_GUESS
     while feasible(hi):
         lo, hi = hi, 2.0 * hi
         if hi > _MAX_PUSH:
             log.warning("every push up to %.0f N is recoverable; stopping there.", lo)
-            return direction * lo
+            return direction * lo, found[lo]
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
         if feasible(mid):
@@ -139,7 +160,7 @@ def max_recoverable_push(
         else:
             hi = mid
         log.info("largest recoverable push in [%.3f, %.3f] N", lo, hi)
-    return direction * lo
+    return direction * lo, found[lo]
 
 
 def _nearest(solved: dict[float, TrajectoryResult], p: float) -> TrajectoryResult:

@@ -425,7 +425,8 @@ def solve_sqp(
         at the iteration limit with the limits met but not yet stationary; NUMERICAL_FAILURE
         when the QP solver fails otherwise. When a QP fails, or the iteration
         limit comes before the limits are met, the problem is approached by a
-        continuation from half its push force and half x_0 (:func:`_continuation`).
+        continuation from half its push force and half x_0 (:func:`_continuation`),
+        unless ``continuation`` is False.
         The arrays are always finite.
 
     Raises:
