@@ -18,7 +18,8 @@ standing at the end.
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
 [--switch-band 0] (the library controller's ``switch_band`` [N]) [--update-first]
 (the estimator's ``PushImmSettings(predict_first=False)``) [--library FILE] (a
-library file of the paper's robot instead of its default); the README's
+library file of the sets' robot instead of its default; the sets must share
+one robot); the README's
 three-link count is ``--sets three_link --seeds 0 12``. A default library not
 in the cache is built first, in this process.
 """
@@ -92,7 +93,7 @@ _MODELS: dict[str, tuple[rb.Robot, TrajectoryLibrary]] = {}
 def _model(name: str, library: str | None = None) -> tuple[rb.Robot, TrajectoryLibrary]:
     if name not in _MODELS:
         robot = rb.Robot.paper() if name == "paper" else rb.Robot.from_urdf(bundled_urdf(name))
-        if library is not None and name == "paper":
+        if library is not None:
             _MODELS[name] = (robot, TrajectoryLibrary.load(library, robot))
         else:
             _MODELS[name] = (robot, TrajectoryLibrary.default(robot))
@@ -129,11 +130,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--switch-band", type=float, default=0.0, metavar="N")
     parser.add_argument("--update-first", action="store_true")
-    parser.add_argument("--library", metavar="FILE", help="the paper's robot's library file")
+    parser.add_argument("--library", metavar="FILE", help="a library file of the sets' robot")
     args = parser.parse_args()
     if not args.switch_band >= 0.0:
         parser.error("--switch-band must be a non-negative push [N].")
     names = list(dict.fromkeys(args.sets))
+    if args.library and len({SETS[name][0] for name in names}) > 1:
+        parser.error("--library needs sets of one robot.")
     for name in names:  # loaded (or built) here: the pool's workers inherit them
         _model(SETS[name][0], args.library)
     seeds, band = range(*args.seeds), args.switch_band
