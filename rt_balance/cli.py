@@ -288,7 +288,9 @@ def cmd_library_build(args: argparse.Namespace) -> int:
         raise UsageError(f"C_limit must be a positive number, not {args.c_limit:g}")
     if args.workers < 1:
         raise UsageError(f"--workers must be at least 1, not {args.workers}")
-    settings = replace(BuildSettings(), c_limit=args.c_limit, adaptive=not args.uniform)
+    settings = replace(
+        BuildSettings(), c_limit=args.c_limit, adaptive=not args.uniform, held_plans=args.held_plans
+    )
     path = Path(args.file) if args.file else default_path(robot)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not os.access(path.parent, os.W_OK):
@@ -393,6 +395,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_robot_options(build)
     build.add_argument("--c-limit", type=float, default=1000.0, help="C_limit (default 1000)")
     build.add_argument("--uniform", action="store_true", help="uniform grid (IV.A) instead")
+    build.add_argument(
+        "--held-plans",
+        action="store_true",
+        help="plans with the foot flat at the end of each held step too (BuildSettings.held_plans)",
+    )
     build.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes")
     build.add_argument("--scheduler", help="Dask scheduler address (tcp://host:port)")
     build.add_argument("--file", help="library file to write (default: the cached default)")

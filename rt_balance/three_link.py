@@ -143,7 +143,7 @@ def three_link_library(
         "load_before": round(load, 2),
         "load_after": round(os.getloadavg()[0], 2),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "settings": asdict(settings),
+        "settings": settings.record(),
     }
     with atomic_write(_info_path(path), "w") as f:
         f.write(json.dumps(info, indent=1))

@@ -1,5 +1,7 @@
 """Library builds: adaptive regions, C_limit, resume after a kill, local and Dask executors."""
 
+from dataclasses import replace
+
 import distributed
 import numpy as np
 import pytest
@@ -63,6 +65,38 @@ def test_every_library_trajectory_is_feasible_with_its_margins(small, robot):
         v = problem.violation(xs_full, us)
         assert v["torque"] <= 1e-6 and v["foot"] <= 1e-6, v
         assert v["angle"] <= 1e-4, v
+
+
+def test_held_plans_keep_the_foot_flat_at_every_held_steps_end(small, robot, tmp_path):
+    """With held_plans every trajectory meets the foot rows at each held step's end as well.
+
+    Rolled out from its own torques on the model, each trajectory's centre of
+    pressure stays on the sole (with the build's margins) at the end of every
+    held step, where the knot optima of the same build leave it; the key of
+    the settings changes only when the option is set.
+    """
+    held = replace(SMALL, impulse_velocities=(), held_plans=True)
+    lib = build_library(robot, held, work_dir=tmp_path)
+    assert held.key(robot) != SMALL.key(robot) == replace(SMALL, held_plans=False).key(robot)
+
+    def worst_held_row(library, t):
+        p, r = library.arrays["push"][t]
+        problem = Problem.build(
+            robot,
+            library.arrays["x0"][t],
+            (p, r),
+            held.horizon,
+            cop_margin=held.cop_margin,
+            angle_margin=held.angle_margin,
+            held_rows=True,
+        )
+        us = library.trajectory(t)[1]
+        return problem.violation(problem.rollout(us), us)["held_foot"]
+
+    assert lib.size >= 4
+    assert max(worst_held_row(lib, t) for t in range(lib.size)) <= 1e-4
+    assert max(worst_held_row(small, t) for t in range(small.size)) > 1e-3
+    assert all(np.all(np.isfinite(lib.trajectory(t)[2])) for t in range(lib.size))
 
 
 def test_margins_tighten_the_problem(robot):

@@ -1,6 +1,5 @@
 """The default library the wheel ships: it loads without a build and holds up."""
 
-import dataclasses
 import json
 import time
 
@@ -25,7 +24,7 @@ def test_the_wheel_ships_the_default_library(tmp_path, monkeypatch):
     t0 = time.perf_counter()
     library = TrajectoryLibrary.default(robot)
     assert time.perf_counter() - t0 < 5.0  # goal: under a second; headroom for a busy machine
-    settings = json.loads(json.dumps(dataclasses.asdict(BuildSettings())))
+    settings = json.loads(json.dumps(BuildSettings().record()))
     assert library.settings["build"] == settings
     assert library.size >= 10
 

@@ -84,6 +84,17 @@ class BuildSettings:
             toe, and the library controller following them on the 1 kHz plant
             (true state) falls at 47 N; with them it holds 60 N forward and 38 N
             backward (seed 0).
+        held_plans: Replace each DDP optimum by its held plan
+            (:func:`rt_balance.trajopt.optimal.held_plan`: the foot flat at the
+            end of each held step too, the gains made again along it) where the
+            SQP finds one. Off by default: with the true state the paper's
+            robot's library then holds every constant head push to 66 N (the
+            default's to 62 N; the limit is 69.7 N) and the three-link
+            human's to 42 N (the default's falls at 30-34 N), but with the IMM
+            the paper's robot holds the README's standard set on 130 of 160
+            runs against 134 and the three-link human its set on 64 of 84
+            against 71 (seed 0 scans and held_runs.py --library, README). The
+            build takes about twice as long.
     """
 
     horizon: int = 300
@@ -104,11 +115,23 @@ class BuildSettings:
     recovery_angles: tuple[tuple[float, ...], ...] = ()
     cop_margin: float = 0.003
     angle_margin: float = 0.03
+    held_plans: bool = False
+
+    def record(self) -> dict:
+        """The settings as a library file stores them and its key hashes them.
+
+        ``held_plans`` only when set: a build without them keeps the record and
+        the key (the shipped files their names) it had before the setting existed.
+        """
+        settings = asdict(self)
+        if not self.held_plans:
+            del settings["held_plans"]
+        return settings
 
     def key(self, robot: Robot) -> str:
         """Hash of these settings with the robot model and the file schema."""
         text = json.dumps(
-            {"settings": asdict(self), "model": robot.model_hash, "schema": SCHEMA_VERSION},
+            {"settings": self.record(), "model": robot.model_hash, "schema": SCHEMA_VERSION},
             sort_keys=True,
         )
         return hashlib.sha256(text.encode()).hexdigest()
@@ -183,10 +206,10 @@ class _Solver:
     """Optimal trajectories along one chain, cached by push, each warm-started from the nearest."""
 
     def __init__(self, robot: Robot, x0: np.ndarray, r: float, settings: BuildSettings) -> None:
-        from rt_balance.trajopt.optimal import optimal_trajectory
+        from rt_balance.trajopt.optimal import held_plan, optimal_trajectory
 
         self.robot, self.x0, self.r, self.settings = robot, x0, r, settings
-        self._optimal = optimal_trajectory
+        self._optimal, self._held_plan = optimal_trajectory, held_plan
         self.cache: dict[float, TrajectoryResult | None] = {}
         self.problems: dict[float, Problem] = {}
         self.solves = 0
@@ -224,7 +247,7 @@ class _Solver:
 
     def _solve(self, p: float, warm: TrajectoryResult | None) -> TrajectoryResult:
         s = self.settings
-        return self._optimal(
+        res = self._optimal(
             self.robot,
             self.x0,
             (p, self.r),
@@ -233,6 +256,9 @@ class _Solver:
             cop_margin=s.cop_margin,
             angle_margin=s.angle_margin,
         )
+        if s.held_plans and res.feasible and res.solver == "ddp":
+            res = self._held_plan(res, self.problem(p)) or res
+        return res
 
     def gap(self, law_p: float, push_p: float) -> float:
         """``|C'(push_p) - C(push_p)|`` using the optimal trajectory of law_p."""
@@ -604,7 +630,7 @@ def _assemble(robot: Robot, settings: BuildSettings, chains: list[Chain]) -> Tra
                 "infeasible_at": None if math.isnan(chain.infeasible_at) else chain.infeasible_at,
             }
         )
-    meta = {"build": asdict(settings), "chains": stats}
+    meta = {"build": settings.record(), "chains": stats}
     return TrajectoryLibrary.from_trajectories(
         robot, trajs, np.array(pushes), np.array(regions), kinds, np.array(costs), meta
     )

@@ -83,7 +83,7 @@ from rt_balance.robot import (
 from rt_balance.trajopt.problem import F_Z_MIN, Problem, Status, TrajectoryResult
 from rt_balance.trajopt.small_qp import law_kernel, qp_kernel
 
-__all__ = ["DdpSettings", "lqr_guess", "policy_rollout", "solve_ddp"]
+__all__ = ["DdpSettings", "gains_at", "lqr_guess", "policy_rollout", "solve_ddp"]
 
 log = logging.getLogger(__name__)
 
@@ -1281,6 +1281,41 @@ def _iterate(ddp: _Ddp, max_iter: int, tol: float) -> tuple[Status, str, int]:
         f"no convergence after {s.max_outer} multiplier updates.",
         iterations,
     )
+
+
+def gains_at(
+    problem: Problem,
+    xs: np.ndarray,
+    us: np.ndarray,
+    K: np.ndarray,
+    multipliers: dict[str, np.ndarray | float],
+    settings: DdpSettings | None = None,
+) -> np.ndarray | None:
+    """The DDP's feedback gains of eq. (5) along a given trajectory of ``problem``.
+
+    One backward pass at the nominal ``xs`` (N+1, nx), ``us`` (N, nu), with
+    every knot's second derivatives computed there and the knot QPs' active
+    foot rows and the augmented Lagrangian's state taken from ``multipliers``
+    (a neighbouring DDP solution's, :attr:`TrajectoryResult.multipliers`),
+    as the DDP's own last pass makes them (:func:`_fresh_gains`). For a
+    trajectory the DDP did not converge to, such as the SQP's with the held
+    rows from a DDP optimum. ``K`` (N, nu, nx): the gains kept should the pass
+    fail.
+
+    Returns:
+        (N, nu, nx) gains, ``u = us[k] - K[k] (x - xs[k])``; None when they are
+        not finite.
+    """
+    ddp = _Ddp(problem, settings or DdpSettings())
+    ddp.xs[:], ddp.us[:] = xs, us
+    ddp.force[:] = problem.robot.trajectory_derivatives(xs[:-1], us, problem.push).force
+    ddp.lam_foot[:] = multipliers["lam_foot"]
+    ddp.lam_up[:], ddp.lam_lo[:] = multipliers["lam_up"], multipliers["lam_lo"]
+    ddp.mu_foot, ddp.mu_state = float(multipliers["mu_foot"]), float(multipliers["mu_state"])
+    ddp.G[:] = -K
+    _fresh_gains(ddp)
+    gains = -ddp.G
+    return gains if np.all(np.isfinite(gains)) else None
 
 
 def _fresh_gains(ddp: _Ddp) -> None:

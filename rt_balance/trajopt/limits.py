@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from rt_balance.robot import Robot
-from rt_balance.trajopt.optimal import optimal_trajectory
+from rt_balance.trajopt.optimal import _HELD_TOL, optimal_trajectory
 from rt_balance.trajopt.problem import DEFAULT_HORIZON, Problem, TrajectoryResult
 from rt_balance.trajopt.transcription import solve_sqp
 
@@ -36,11 +36,6 @@ _FIRST_GUESS = 20.0
 
 _MAX_PUSH = 2000.0
 """Magnitude beyond which the bracketing gives up [N]."""
-
-_HELD_TOL = 1e-6
-"""Largest violation [state, torque and foot-row units] of a held-row SQP solution
-judged feasible: the DDP's ``foot_tol``, here on every family (the DDP accepts 1e-5
-on the state box)."""
 
 
 def push_profile(

@@ -21,7 +21,7 @@ import numpy as np
 
 from rt_balance.cost import Cost, lqr
 from rt_balance.robot import Equilibrium, Robot
-from rt_balance.trajopt.ddp import solve_ddp
+from rt_balance.trajopt.ddp import gains_at, solve_ddp
 from rt_balance.trajopt.problem import (
     COP_MARGIN,
     DEFAULT_HORIZON,
@@ -31,7 +31,7 @@ from rt_balance.trajopt.problem import (
 )
 from rt_balance.trajopt.transcription import solve_sqp
 
-__all__ = ["optimal_trajectory"]
+__all__ = ["held_plan", "optimal_trajectory"]
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,11 @@ limits, so it needs a good start, not a feasible one: from 3e-3 instead of 1e-4
 the SQP stops five iterations earlier on the 42 N head push (cold solve 638 ->
 490 ms), and the optima of the 50, 55, -38 N head pushes and of the library's
 margin problems (47, -35 N, an instantaneous push) are the same."""
+_HELD_TOL = 1e-6
+"""Largest violation [state, torque and foot-row units] of an SQP solution with the
+held rows judged to meet them (:func:`held_plan`, the held limit of
+:mod:`rt_balance.trajopt.limits`): the DDP's ``foot_tol``, here on every family (the
+DDP accepts 1e-5 on the state box)."""
 _INIT_RTOL = 1e-3
 """Relative cost decrease per SQP step below which the initializer hands over.
 
@@ -140,6 +145,49 @@ def optimal_trajectory(
         f"then DDP {ddp.status} ({ddp.message})"
     )
     return replace(best, status=status, solve_time=elapsed, message=message)
+
+
+def held_plan(result: TrajectoryResult, problem: Problem) -> TrajectoryResult | None:
+    """A DDP optimum of ``problem`` made to meet the foot rows at each held step's end too.
+
+    The SQP with :attr:`Problem.held_rows` from the optimum (without its
+    continuation), then the DDP's gains made again along its trajectory
+    (:func:`rt_balance.trajopt.ddp.gains_at`, the optimum's multipliers). A
+    plan the robot can follow holding each torque for T: the knot optima put
+    the centre of pressure past the toe by a step's end (the paper's robot's
+    for 42 N at the head by 1.7 N m of ankle moment), and the simulated robot
+    following one tilts its foot there. The DDP does not enforce the held rows
+    itself, so the gains are its knot problem's along the held trajectory.
+
+    Args:
+        result: A feasible DDP solution of ``problem`` (with its multipliers).
+        problem: Its problem, without held rows.
+
+    Returns:
+        The held trajectory (solver ``"sqp"``, its cost and violations under
+        the held rows, the recomputed gains), or None when the SQP does not
+        meet every row to 1e-6 or the gains are not finite.
+    """
+    if problem.held_rows or result.multipliers is None:
+        raise ValueError("held_plan needs a DDP solution of a problem without held rows.")
+    held = replace(problem, held_rows=True)
+    sqp = solve_sqp(held, result.xs, result.us, tol=_HELD_TOL, continuation=False)
+    if max(sqp.violation.values()) > _HELD_TOL:
+        log.info("held plan: %s (%s)", sqp.status, sqp.message)
+        return None
+    K = gains_at(problem, sqp.xs, sqp.us, result.K, result.multipliers)
+    if K is None:
+        return None
+    return replace(
+        result,
+        xs=sqp.xs,
+        us=sqp.us,
+        K=K,
+        cost=sqp.cost,
+        violation=sqp.violation,
+        solver="sqp",
+        message=f"{result.message[:-1]}; held by the SQP: {sqp.message}",
+    )
 
 
 def _lqr_gain(problem: Problem) -> np.ndarray:
