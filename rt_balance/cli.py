@@ -288,6 +288,8 @@ def cmd_library_build(args: argparse.Namespace) -> int:
         raise UsageError(f"C_limit must be a positive number, not {args.c_limit:g}")
     if args.workers < 1:
         raise UsageError(f"--workers must be at least 1, not {args.workers}")
+    if args.held_plans and not args.file:
+        raise UsageError("--held-plans needs --file: a held-plans library is not the default")
     settings = replace(
         BuildSettings(), c_limit=args.c_limit, adaptive=not args.uniform, held_plans=args.held_plans
     )

@@ -111,6 +111,7 @@ def test_run_profiles_and_the_realtime_clock(capsys):
         (["run", "--sequence", "1,x"], "not a comma-separated list"),
         (["run", "--force-offset", "2"], "needs 2 forces"),
         (["view", "/no/such/run.rrd"], "recording not found"),
+        (["library", "build", "--held-plans"], "needs --file"),
         ([], "required"),
     ],
 )

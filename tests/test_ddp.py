@@ -342,27 +342,32 @@ def test_returned_gains_are_those_of_the_solution(robot, head42):
 
 
 def test_gains_at_a_nominal_are_one_exact_backward_pass_there(robot):
-    """gains_at is the exact backward pass at the trajectory it is given, with its multipliers.
+    """gains_at is the exact backward pass at the trajectory it is given.
 
     At the DDP's solution it is the solution's own gains (to the 1e-3 of the
-    test above); along the held plan of the same push (the SQP with the held
+    test above). Along the held plan of the same push (the SQP with the held
     rows from it; 45 N at the head, whose optimum leaves the held rows by 1.9 N
-    m) it is that pass at the held trajectory, and differs from the solution's
-    gains there.
+    m) it differs from them, and it does not depend on the foot-row
+    multipliers handed in: the plan's knot rows all have slack, where the
+    optimum's multipliers would have moved the gains by a third.
     """
     problem = Problem.build(robot, np.zeros(robot.nx), (45.0, robot.head), 300)
     ddp = optimal_trajectory(robot, problem.x0, (45.0, robot.head), 300)
     assert ddp.feasible and ddp.solver == "ddp", ddp.message
-    K = gains_at(problem, ddp.xs, ddp.us, ddp.K, ddp.multipliers)
+    K = gains_at(problem, ddp.xs, ddp.us, ddp.multipliers)
     np.testing.assert_allclose(K, fresh_gains(problem, ddp), rtol=0, atol=1e-9)
     per_knot = np.abs(ddp.K - K).max(axis=(1, 2)) / np.abs(K).max(axis=(1, 2))
     assert per_knot.max() <= 1e-3
     held = held_plan(ddp, problem)
-    assert held is not None and held.violation["held_foot"] <= 1e-6
-    assert problem.violation(ddp.xs, ddp.us)["foot"] <= 1e-6
+    assert held is not None and held.solver == "held"
+    assert held.violation["held_foot"] <= 1e-6
     assert replace(problem, held_rows=True).violation(ddp.xs, ddp.us)["held_foot"] > 1.0
-    np.testing.assert_allclose(held.K, fresh_gains(problem, held), rtol=0, atol=1e-9)
     assert np.abs(held.K - ddp.K).max() > 1e-3 * np.abs(ddp.K).max()
+    m = ddp.multipliers
+    for lam in (2.0 * m["lam_foot"], np.zeros_like(m["lam_foot"])):
+        again = gains_at(problem, held.xs, held.us, {**m, "lam_foot": lam})
+        np.testing.assert_array_equal(again, held.K)
+    assert not np.allclose(fresh_gains(problem, held), held.K, rtol=0.1)
 
 
 def test_second_derivatives_are_computed_again_where_the_nominal_moved(robot, head42):

@@ -87,14 +87,9 @@ class BuildSettings:
         held_plans: Replace each DDP optimum by its held plan
             (:func:`rt_balance.trajopt.optimal.held_plan`: the foot flat at the
             end of each held step too, the gains made again along it) where the
-            SQP finds one. Off by default: with the true state the paper's
-            robot's library then holds every constant head push to 66 N (the
-            default's to 62 N; the limit is 69.7 N) and the three-link
-            human's to 42 N (the default's falls at 30-34 N), but with the IMM
-            the paper's robot holds the README's standard set on 130 of 160
-            runs against 134 and the three-link human its set on 64 of 84
-            against 71 (seed 0 scans and held_runs.py --library, README). The
-            build takes about twice as long.
+            SQP finds one. Off by default: measured in the README (Status,
+            "Held plans"), it helps the true state and not the IMM. The build
+            takes about twice as long.
     """
 
     horizon: int = 300

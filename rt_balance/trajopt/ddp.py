@@ -1287,33 +1287,40 @@ def gains_at(
     problem: Problem,
     xs: np.ndarray,
     us: np.ndarray,
-    K: np.ndarray,
     multipliers: dict[str, np.ndarray | float],
     settings: DdpSettings | None = None,
 ) -> np.ndarray | None:
     """The DDP's feedback gains of eq. (5) along a given trajectory of ``problem``.
 
-    One backward pass at the nominal ``xs`` (N+1, nx), ``us`` (N, nu), with
-    every knot's second derivatives computed there and the knot QPs' active
-    foot rows and the augmented Lagrangian's state taken from ``multipliers``
-    (a neighbouring DDP solution's, :attr:`TrajectoryResult.multipliers`),
-    as the DDP's own last pass makes them (:func:`_fresh_gains`). For a
-    trajectory the DDP did not converge to, such as the SQP's with the held
-    rows from a DDP optimum. ``K`` (N, nu, nx): the gains kept should the pass
-    fail.
+    One backward pass at the nominal ``xs`` (N+1, nx), ``us`` (N, nu), every
+    knot's second derivatives computed there, as the DDP's own last pass makes
+    them (:func:`_fresh_gains`), for a trajectory the DDP did not converge to
+    (the SQP's with the held rows from a DDP optimum). The augmented
+    Lagrangian's state comes from ``multipliers``, a neighbouring DDP
+    solution's (:attr:`TrajectoryResult.multipliers`), and so do the knot QPs'
+    foot-row multipliers, but only on the rows at their bound along this
+    trajectory (to the DDP's ``foot_tol``): the pass weights the rows with a
+    multiplier across ``Q_uu``, which leaves the gains as they are on a row it
+    keeps active and changes them on one with slack (at the held plan of 45 N
+    at the head, the optimum's multipliers on rows with 0.005-1.9 N m of
+    slack moved the gains by a third).
 
     Returns:
-        (N, nu, nx) gains, ``u = us[k] - K[k] (x - xs[k])``; None when they are
-        not finite.
+        (N, nu, nx) gains, ``u = us[k] - K[k] (x - xs[k])``; None when the pass
+        fails or they are not finite.
     """
     ddp = _Ddp(problem, settings or DdpSettings())
     ddp.xs[:], ddp.us[:] = xs, us
-    ddp.force[:] = problem.robot.trajectory_derivatives(xs[:-1], us, problem.push).force
-    ddp.lam_foot[:] = multipliers["lam_foot"]
     ddp.lam_up[:], ddp.lam_lo[:] = multipliers["lam_up"], multipliers["lam_lo"]
     ddp.mu_foot, ddp.mu_state = float(multipliers["mu_foot"]), float(multipliers["mu_state"])
-    ddp.G[:] = -K
-    _fresh_gains(ddp)
+    ddp.linearise(second_order=True, reuse=0.0)
+    at_bound = ddp.foot_rows(ddp.us, ddp.force) >= -ddp.s.foot_tol
+    ddp.lam_foot[:] = np.where(at_bound, multipliers["lam_foot"], 0.0)
+    try:
+        ddp.backward(*ddp.cost_terms())
+    except (_NotPositiveDefiniteError, np.linalg.LinAlgError) as err:
+        log.debug("gains_at: the backward pass failed (%s)", err)
+        return None
     gains = -ddp.G
     return gains if np.all(np.isfinite(gains)) else None
 

@@ -164,9 +164,10 @@ def held_plan(result: TrajectoryResult, problem: Problem) -> TrajectoryResult | 
         problem: Its problem, without held rows.
 
     Returns:
-        The held trajectory (solver ``"sqp"``, its cost and violations under
-        the held rows, the recomputed gains), or None when the SQP does not
-        meet every row to 1e-6 or the gains are not finite.
+        The held trajectory (solver ``"held"``, its cost and violations under
+        the held rows, the recomputed gains; the optimum's multipliers, for a
+        DDP warm-started from it, its iterations and solve time), or None when
+        the SQP does not meet every row to 1e-6 or the gains fail.
     """
     if problem.held_rows or result.multipliers is None:
         raise ValueError("held_plan needs a DDP solution of a problem without held rows.")
@@ -175,7 +176,7 @@ def held_plan(result: TrajectoryResult, problem: Problem) -> TrajectoryResult | 
     if max(sqp.violation.values()) > _HELD_TOL:
         log.info("held plan: %s (%s)", sqp.status, sqp.message)
         return None
-    K = gains_at(problem, sqp.xs, sqp.us, result.K, result.multipliers)
+    K = gains_at(problem, sqp.xs, sqp.us, result.multipliers)
     if K is None:
         return None
     return replace(
@@ -185,7 +186,7 @@ def held_plan(result: TrajectoryResult, problem: Problem) -> TrajectoryResult | 
         K=K,
         cost=sqp.cost,
         violation=sqp.violation,
-        solver="sqp",
+        solver="held",
         message=f"{result.message[:-1]}; held by the SQP: {sqp.message}",
     )
 

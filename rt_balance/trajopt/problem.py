@@ -317,7 +317,9 @@ class TrajectoryResult:
         message: One sentence on the outcome.
         push: (N, 2) the push profile solved for. x_d: (N+1, nx) the targets.
         violation: Largest violation per constraint family (see Problem.violation).
-        solver: Which solver produced it ("sqp", "ddp").
+        solver: Which solver produced it ("sqp", "ddp"; "held" for
+            :func:`rt_balance.trajopt.optimal.held_plan`'s: the SQP's trajectory
+            with the DDP's gains along it).
         multipliers: The DDP's multipliers at the solution: ``lam_foot`` (N, 3) of
             the foot rows (its knot QPs'), ``lam_up``/``lam_lo`` (N, nx) of the
             state box on x_1..x_N and the penalties ``mu_foot``, ``mu_state`` (its
