@@ -152,7 +152,8 @@ def held_plan(result: TrajectoryResult, problem: Problem) -> TrajectoryResult | 
 
     The SQP with :attr:`Problem.held_rows` from the optimum (without its
     continuation), then the DDP's gains made again along its trajectory
-    (:func:`rt_balance.trajopt.ddp.gains_at`, the optimum's multipliers). A
+    (:func:`rt_balance.trajopt.ddp.gains_at`, the optimum's multipliers on the
+    rows at their bound). A
     plan the robot can follow holding each torque for T: the knot optima put
     the centre of pressure past the toe by a step's end (the paper's robot's
     for 42 N at the head by 1.7 N m of ankle moment), and the simulated robot
