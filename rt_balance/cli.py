@@ -253,6 +253,8 @@ def _print_library(library: object, path: Path) -> None:
         f"({kinds['constant']} constant pushes, {kinds['impulse']} instantaneous, "
         f"{kinds['recovery']} recovery)"
     )
+    if library.settings.get("build", {}).get("held_plans"):  # type: ignore[attr-defined]
+        print("  held plans: the foot flat at the end of each held step too")
     constant = np.flatnonzero(a["kind"] == 0)
     for r in np.unique(a["push"][constant, 1]):
         rows = constant[a["push"][constant, 1] == r]

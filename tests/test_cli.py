@@ -1,4 +1,4 @@
-"""`rt-balance run` and `view`: the summary, the recording, and one-sentence errors with exit 2."""
+"""`rt-balance run`, `view` and `library info`: the summary, the recording, one-sentence errors."""
 
 import subprocess
 import sys
@@ -166,3 +166,25 @@ def test_run_takes_the_estimator_and_the_law(extra, label, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert label in out and "balanced for 0.30 s" in out
+
+
+def test_library_info_says_when_the_plans_are_held(tmp_path, capsys):
+    """`library info` prints the regions, and says so of a library built with held plans."""
+    import rt_balance as rb
+    from rt_balance.library.build import BuildSettings, build_library
+
+    robot = rb.Robot.paper()
+    settings = BuildSettings(horizon=100, r_grid=(0.653,), p_max=10.0, impulse_velocities=())
+    for held in (False, True):
+        path = tmp_path / f"held-{held}.npz"
+        library = build_library(
+            robot,
+            BuildSettings(**{**settings.__dict__, "held_plans": held}),
+            work_dir=tmp_path / str(held),
+        )
+        library.save(path)
+        assert main(["library", "info", str(path)]) == 0
+        out = capsys.readouterr().out
+        assert f"library {path}: {library.size} trajectories" in out
+        assert "r = 0.653 m: [" in out
+        assert ("held plans" in out) is held
