@@ -22,6 +22,20 @@ SMALL = BuildSettings(
 TINY = BuildSettings(**{**SMALL.__dict__, "p_max": 10.0, "impulse_velocities": ()})
 
 
+def library_problem(robot, library, t, settings, held_rows=False):
+    """The problem trajectory t of a library solves, with the build's horizon and margins."""
+    p, r = library.arrays["push"][t]
+    return Problem.build(
+        robot,
+        library.arrays["x0"][t],
+        (p, r),
+        settings.horizon,
+        cop_margin=settings.cop_margin,
+        angle_margin=settings.angle_margin,
+        held_rows=held_rows,
+    )
+
+
 @pytest.fixture(scope="module")
 def robot():
     return rb.Robot.paper()
@@ -52,15 +66,7 @@ def test_every_library_trajectory_is_feasible_with_its_margins(small, robot):
     assert (SMALL.cop_margin, SMALL.angle_margin) == (0.003, 0.03)
     for t in range(small.size):
         us = small.trajectory(t)[1]
-        p, r = small.arrays["push"][t]
-        problem = Problem.build(
-            robot,
-            small.arrays["x0"][t],
-            (p, r),
-            SMALL.horizon,
-            cop_margin=SMALL.cop_margin,
-            angle_margin=SMALL.angle_margin,
-        )
+        problem = library_problem(robot, small, t, SMALL)
         xs_full = problem.rollout(us)
         v = problem.violation(xs_full, us)
         assert v["torque"] <= 1e-6 and v["foot"] <= 1e-6, v
@@ -80,16 +86,7 @@ def test_held_plans_keep_the_foot_flat_at_every_held_steps_end(small, robot, tmp
     assert held.key(robot) != SMALL.key(robot) == replace(SMALL, held_plans=False).key(robot)
 
     def worst_held_row(library, t):
-        p, r = library.arrays["push"][t]
-        problem = Problem.build(
-            robot,
-            library.arrays["x0"][t],
-            (p, r),
-            held.horizon,
-            cop_margin=held.cop_margin,
-            angle_margin=held.angle_margin,
-            held_rows=True,
-        )
+        problem = library_problem(robot, library, t, held, held_rows=True)
         us = library.trajectory(t)[1]
         return problem.violation(problem.rollout(us), us)["held_foot"]
 

@@ -23,9 +23,8 @@ import math
 import numpy as np
 
 from rt_balance.robot import Robot
-from rt_balance.trajopt.optimal import _HELD_TOL, optimal_trajectory
+from rt_balance.trajopt.optimal import held_solve, optimal_trajectory
 from rt_balance.trajopt.problem import DEFAULT_HORIZON, Problem, TrajectoryResult
-from rt_balance.trajopt.transcription import solve_sqp
 
 __all__ = ["max_recoverable_push", "push_profile"]
 
@@ -129,11 +128,8 @@ def _largest_recoverable(
             return res.feasible
         problem = Problem.build(robot, x0, profile, held_rows=True)
         for start in (res, *([_nearest(held, p)] if held else [])):
-            # From a guess near the answer: the continuation's cold stages, minutes
-            # of proxsuite near the limit, would find nothing the guess does not.
-            sqp = solve_sqp(problem, start.xs, start.us, tol=_HELD_TOL, continuation=False)
-            log.info("  held rows from the %s: %s (%s)", start.solver, sqp.status, sqp.message)
-            if max(sqp.violation.values()) <= _HELD_TOL:
+            sqp = held_solve(problem, start)
+            if sqp is not None:
                 held[p] = sqp
                 return True
         return False

@@ -31,7 +31,7 @@ from rt_balance.trajopt.problem import (
 )
 from rt_balance.trajopt.transcription import solve_sqp
 
-__all__ = ["held_plan", "optimal_trajectory"]
+__all__ = ["held_plan", "held_solve", "optimal_trajectory"]
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +45,8 @@ the SQP stops five iterations earlier on the 42 N head push (cold solve 638 ->
 margin problems (47, -35 N, an instantaneous push) are the same."""
 _HELD_TOL = 1e-6
 """Largest violation [state, torque and foot-row units] of an SQP solution with the
-held rows judged to meet them (:func:`held_plan`, the held limit of
-:mod:`rt_balance.trajopt.limits`): the DDP's ``foot_tol``, here on every family (the
-DDP accepts 1e-5 on the state box)."""
+held rows judged to meet them (:func:`held_solve`): the DDP's ``foot_tol``, here on
+every family (the DDP accepts 1e-5 on the state box)."""
 _INIT_RTOL = 1e-3
 """Relative cost decrease per SQP step below which the initializer hands over.
 
@@ -147,11 +146,26 @@ def optimal_trajectory(
     return replace(best, status=status, solve_time=elapsed, message=message)
 
 
+def held_solve(problem: Problem, start: TrajectoryResult) -> TrajectoryResult | None:
+    """The SQP of ``problem`` (with :attr:`Problem.held_rows`) from ``start``'s trajectory.
+
+    Without the continuation: from a guess near the answer its cold stages,
+    minutes of proxsuite near the limit, find nothing the guess does not.
+
+    Returns:
+        The SQP's trajectory, or None when it does not meet every limit to
+        ``_HELD_TOL`` (a statement about the SQP from this start).
+    """
+    sqp = solve_sqp(problem, start.xs, start.us, tol=_HELD_TOL, continuation=False)
+    log.info("held rows from the %s: %s (%s)", start.solver, sqp.status, sqp.message)
+    return sqp if max(sqp.violation.values()) <= _HELD_TOL else None
+
+
 def held_plan(result: TrajectoryResult, problem: Problem) -> TrajectoryResult | None:
     """A DDP optimum of ``problem`` made to meet the foot rows at each held step's end too.
 
-    The SQP with :attr:`Problem.held_rows` from the optimum (without its
-    continuation), then the DDP's gains made again along its trajectory
+    The SQP with :attr:`Problem.held_rows` from the optimum
+    (:func:`held_solve`), then the DDP's gains made again along its trajectory
     (:func:`rt_balance.trajopt.ddp.gains_at`, the optimum's multipliers on the
     rows at their bound). A
     plan the robot can follow holding each torque for T: the knot optima put
@@ -172,10 +186,8 @@ def held_plan(result: TrajectoryResult, problem: Problem) -> TrajectoryResult | 
     """
     if problem.held_rows or result.multipliers is None:
         raise ValueError("held_plan needs a DDP solution of a problem without held rows.")
-    held = replace(problem, held_rows=True)
-    sqp = solve_sqp(held, result.xs, result.us, tol=_HELD_TOL, continuation=False)
-    if max(sqp.violation.values()) > _HELD_TOL:
-        log.info("held plan: %s (%s)", sqp.status, sqp.message)
+    sqp = held_solve(replace(problem, held_rows=True), result)
+    if sqp is None:
         return None
     K = gains_at(problem, sqp.xs, sqp.us, result.multipliers)
     if K is None:
