@@ -62,6 +62,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +77,8 @@ __all__ = [
     "PAPER",
     "ExperimentConfig",
     "Trace",
+    "held_push_search",
+    "held_push_searches",
     "largest_held_push",
     "reproduce",
     "run_cost",
@@ -116,7 +119,9 @@ class ExperimentConfig:
         horizon: Knots of the optimal controller's trajectories (and of a Fig. 17
             run, T each).
         hold_duration: A push is held when the robot stands this long under it [s].
-        limit_tol: Resolution of the largest-held-push bisection [N].
+        limit_tol: Resolution of the largest-held-push search [N].
+        limit_step: Spacing of that search's upward scan [N] (None: bisection alone;
+            see :func:`largest_held_push`).
         bisection_tol: Resolution of the recoverable-push limit [N].
         limit_controllers: Controllers whose largest held push is searched.
         compute_limits: Find bisection limits missing from the cache (they cost many
@@ -138,6 +143,7 @@ class ExperimentConfig:
     horizon: int = 300
     hold_duration: float = 5.0
     limit_tol: float = 0.5
+    limit_step: float | None = 4.0
     bisection_tol: float = 0.5
     limit_controllers: tuple[str, ...] = (
         "lqr_truth",
@@ -169,6 +175,7 @@ class ExperimentConfig:
             mismatch_seeds=(0,),
             mismatch_duration=1.0,
             limit_tol=4.0,
+            limit_step=None,
             bisection_tol=2.0,
             limit_controllers=("lqr_truth", "library_truth", "library_ekf"),
             compute_limits=False,
@@ -381,29 +388,44 @@ def simulate(
 
 
 def largest_held_push(
-    held: Callable[[float], bool], upper: float, tol: float
+    held: Callable[[float], bool], upper: float, tol: float, step: float | None = None
 ) -> tuple[float, float, int]:
-    """The largest push magnitude in ``[0, upper]`` that ``held`` holds, by bisection.
+    """The largest push magnitude in ``[0, upper]`` up to which every push tried is held.
 
-    Assumes a controller that holds a push holds every smaller one in the same
-    direction (checked only at the points tried).
+    Scans upward, ``step``, ``2 step``, ... (the last point ``upper``), to the first
+    push that falls, then bisects between the last push held and it. A
+    controller's verdicts need not be monotone in the push (the three-link
+    human's library with the true state falls at 30-34 N and holds 36-42 N):
+    the scan finds a fall wherever one lies on its grid, so a push that falls
+    below one that is held ends the search there instead of hiding behind a
+    bisection that never tries it. Between scan points and inside the final
+    bracket the verdicts are assumed monotone. ``step=None`` (or ``step >=
+    upper``) is the plain bisection of ``[0, upper]``, tried from ``upper`` down.
 
     Args:
         held: ``held(p)`` is True when the robot stands under a constant push of
             magnitude ``p`` [N] (the caller chooses the direction).
         upper: Largest magnitude tried [N]. tol: Resolution [N].
+        step: Spacing of the upward scan [N]; None for bisection alone.
 
     Returns:
-        ``(held, fell, runs)``: the largest magnitude found held (0 if none), the
-        smallest found to fall (``inf`` when even ``upper`` was held: the limit lies
-        beyond the search), ``fell - held <= tol``; and the runs taken.
+        ``(held, fell, runs)``: the largest magnitude up to which every push tried
+        was held (0 if none), the smallest found to fall (``inf`` when every push
+        tried up to ``upper`` was held), ``fell - held <= tol``; and the runs taken.
     """
-    if not (upper > 0.0 and tol > 0.0):
-        raise ValueError(f"upper ({upper}) and tol ({tol}) must be positive.")
-    runs = 1
-    if held(upper):
+    if not (upper > 0.0 and tol > 0.0) or (step is not None and not step > 0.0):
+        raise ValueError(f"upper ({upper}), tol ({tol}) and step ({step}) must be positive.")
+    spacing = upper if step is None else min(step, upper)
+    lo, runs = 0.0, 0
+    for k in range(1, math.ceil(upper / spacing - 1e-9) + 1):
+        p = min(k * spacing, upper)
+        runs += 1
+        if not held(p):
+            hi = p
+            break
+        lo = p
+    else:
         return upper, math.inf, runs
-    lo, hi = 0.0, upper
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
         runs += 1
@@ -899,6 +921,55 @@ def reproduce(
     return results
 
 
+def held_push_search(
+    robot: Robot,
+    make: Callable[[], Any],
+    r: float,
+    upper: float,
+    tol: float,
+    step: float | None,
+    hold_duration: float,
+    seed: int,
+    targets: _Targets | None = None,
+) -> tuple[float, float, int]:
+    """One largest-held-push search (:func:`largest_held_push`) for one controller.
+
+    A top-level function, so that a worker process can run it. ``make()``
+    builds the controller once (its warm starts carry over between runs, as
+    when searched in one process); the push is constant at ``r`` on the push
+    link, ``upper``'s sign its direction.
+
+    Returns:
+        ``(held, fell, runs)`` with the magnitudes [N] as :func:`largest_held_push`'s.
+    """
+    ctrl, sign = make(), math.copysign(1.0, upper)
+
+    def held(p: float) -> bool:
+        push = PushProfile.constant(sign * p, r)
+        return simulate(robot, ctrl, push, hold_duration, seed=seed, targets=targets).balanced
+
+    return largest_held_push(held, abs(upper), tol, step)
+
+
+def held_push_searches(
+    jobs: dict[Any, tuple], workers: int | None = None
+) -> dict[Any, tuple[float, float, int]]:
+    """:func:`held_push_search` for each of ``jobs`` (name: its arguments), side by side.
+
+    ``workers`` processes (default: the machine's cores); the searches are
+    independent and each gives what it gives in one process. Submitted in the
+    order given, so put the slowest first.
+    """
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    if workers <= 1:
+        return {name: held_push_search(*args) for name, args in jobs.items()}
+    import concurrent.futures as cf
+
+    with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {name: pool.submit(held_push_search, *args) for name, args in jobs.items()}
+        return {name: fut.result() for name, fut in futures.items()}
+
+
 def _limits(
     robot: Robot,
     library: Any,
@@ -906,6 +977,7 @@ def _limits(
     limits: _Limits,
     targets: _Targets,
     controllers: tuple[Any, Any, Any],
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Largest constant head push held by each controller, forward and backward.
 
@@ -913,7 +985,9 @@ def _limits(
     optimal controller's classes. The optimal controller (``optimal_truth``:
     the optimal trajectory for the true push from the true state, followed
     with its gains) keeps the library's execution margins, so that it stands
-    for the best the library could be on the simulated robot.
+    for the best the library could be on the simulated robot. The searches run
+    side by side (:func:`held_push_searches`, ``workers`` processes), the
+    optimal controller's first (each of its runs solves a trajectory).
     """
     balance, lqr_gs, optimal = controllers
     build = library.settings.get("build", {})
@@ -922,33 +996,38 @@ def _limits(
     if "optimal_truth" in cfg.limit_controllers:
         out["optimal_truth_margins"] = margins  # None: the optimiser's own
     makers = {
-        "lqr_truth": lambda: lqr_gs(robot, use_truth=True),
-        "lqr_ekf": lambda: lqr_gs(robot, use_truth=False),
-        "library_truth": lambda: balance(robot, library, use_truth=True),
-        "library_ekf": lambda: balance(robot, library, use_truth=False),
-        "optimal_truth": lambda: optimal(robot, horizon=cfg.horizon, **margins),
+        "optimal_truth": partial(optimal, robot, horizon=cfg.horizon, **margins),
+        "lqr_truth": partial(lqr_gs, robot, use_truth=True),
+        "lqr_ekf": partial(lqr_gs, robot, use_truth=False),
+        "library_truth": partial(balance, robot, library, use_truth=True),
+        "library_ekf": partial(balance, robot, library, use_truth=False),
     }
-    for direction, sign in (("forward", 1), ("backward", -1)):
-        bound = limits.get(robot.head, sign)
+    directions = (("forward", 1), ("backward", -1))
+    bounds = {direction: limits.get(robot.head, sign) for direction, sign in directions}
+    jobs = {}
+    for name, make in makers.items():
+        if name not in cfg.limit_controllers:
+            continue
+        for direction, sign in directions:
+            bound = bounds[direction]
+            upper = max(1.2 * bound, 10.0) if bound is not None else _SEARCH_WITHOUT_LIMIT
+            jobs[name, direction] = (
+                robot,
+                make,
+                robot.head,
+                sign * upper,
+                cfg.limit_tol,
+                cfg.limit_step,
+                cfg.hold_duration,
+                cfg.seed,
+                targets,
+            )
+    found = held_push_searches(jobs, workers)
+    for direction, _ in directions:
+        bound = bounds[direction]
         entry: dict[str, Any] = {"bisection": bound}
-        upper = max(1.2 * bound, 10.0) if bound is not None else _SEARCH_WITHOUT_LIMIT
-        for name, make in makers.items():
-            if name not in cfg.limit_controllers:
-                continue
-            ctrl = make()
-
-            def held(p: float, ctrl: Any = ctrl, sign: int = sign) -> bool:
-                trace = simulate(
-                    robot,
-                    ctrl,
-                    PushProfile.constant(sign * p, robot.head),
-                    cfg.hold_duration,
-                    seed=cfg.seed,
-                    targets=targets,
-                )
-                return trace.balanced
-
-            value, fell, runs = largest_held_push(held, upper, cfg.limit_tol)
+        for name in cfg.limit_controllers:
+            value, fell, runs = found[name, direction]
             entry[name] = value
             entry[f"{name}_falls_at"] = _finite(fell)
             entry[f"{name}_beyond_search"] = not math.isfinite(fell)
@@ -1149,7 +1228,7 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
         "The fall depends on the foot (its length and the ankle at sole height, not given "
         "in the paper), on the torque QP's centre-of-pressure margin, on the fall test "
         f"(joint limits, CoP off the sole) and on the hold time ({fwd_hold:g} s here); the "
-        f"bisection resolves it to {results['config']['limit_tol']:g} N.",
+        f"the search resolves it to {results['config']['limit_tol']:g} N.",
     )
     held = fwd["library_ekf"]
     add(
@@ -1230,6 +1309,18 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def _search_words(cfg: dict[str, Any]) -> str:
+    """How a largest-held-push search went (:func:`largest_held_push`), as a sentence."""
+    tol, step = cfg["limit_tol"], cfg.get("limit_step")
+    if step is None:
+        return f"found by bisection to {tol:g} N."
+    return (
+        f"found by an upward scan in {step:g} N steps to the first push that falls, then "
+        f"bisection to {tol:g} N, so every push tried up to the value held (the verdicts "
+        "need not be monotone in the push)."
+    )
+
+
 def _limits_markdown(results: dict[str, Any]) -> list[str]:
     """The report's section on the largest constant head push held, as Markdown lines."""
     lim = results["limits"]
@@ -1238,7 +1329,7 @@ def _limits_markdown(results: dict[str, Any]) -> list[str]:
         "## Largest constant head push held",
         "",
         f"Constant push at the head (r = {lim['r']:.3f} m), held when the robot stands for "
-        f"{lim['hold_duration']:g} s; found by bisection to {results['config']['limit_tol']:g} N. "
+        f"{lim['hold_duration']:g} s; {_search_words(results['config'])} "
         "The bisection limit is the largest push from which any controller can recover "
         "(trajectory optimisation on the model)."
         + (

@@ -167,6 +167,8 @@ class ThreeLinkConfig:
         build_library: Build the three-link library when none exists.
         hold_duration: A push is held when the robot stands this long under it [s].
         limit_tol: Resolution of the largest-held-push search [N].
+        limit_step: Spacing of its upward scan [N] (None: bisection alone; see
+            :func:`rt_balance.experiments.largest_held_push`).
         timing_push: Head push of the step-timing runs (EKF, true state) [N].
         timing_duration: Steps timed, as seconds of standing [s]: a run that
             falls is followed by another (next seed) until this many steps are
@@ -183,6 +185,7 @@ class ThreeLinkConfig:
     build_library: bool = True
     hold_duration: float = 5.0
     limit_tol: float = 1.0
+    limit_step: float | None = 2.0
     timing_push: float = 20.0
     timing_duration: float = 5.0
 
@@ -199,6 +202,7 @@ class ThreeLinkConfig:
             build_library=False,
             hold_duration=2.5,
             limit_tol=4.0,
+            limit_step=None,
             timing_duration=2.0,
         )
 
@@ -334,21 +338,38 @@ def three_link_section(
 def _held(
     robot: Robot, library: TrajectoryLibrary, bound: float | None, cfg: ThreeLinkConfig, seed: int
 ) -> dict[str, Any]:
-    """The largest constant head push the library controller holds, with the EKF and the truth."""
+    """The largest constant head push the library controller holds, with the EKF and the truth.
+
+    The two searches run side by side
+    (:func:`rt_balance.experiments.held_push_searches`).
+    """
+    from functools import partial
+
     from rt_balance.controllers import BalanceController
-    from rt_balance.experiments import largest_held_push, simulate
-    from rt_balance.plant import PushProfile
+    from rt_balance.experiments import held_push_searches
 
-    held: dict[str, Any] = {"r": robot.head, "hold_duration": cfg.hold_duration}
+    held: dict[str, Any] = {
+        "r": robot.head,
+        "hold_duration": cfg.hold_duration,
+        "limit_tol": cfg.limit_tol,
+        "limit_step": cfg.limit_step,
+    }
     upper = max(1.2 * bound, 10.0) if bound is not None else 100.0
-    for name, use_truth in (("library_ekf", False), ("library_truth", True)):
-        ctrl = BalanceController(robot, library, use_truth=use_truth)
-
-        def holds(p: float, ctrl: Any = ctrl) -> bool:
-            push = PushProfile.constant(p, robot.head)
-            return simulate(robot, ctrl, push, cfg.hold_duration, seed=seed).balanced
-
-        value, fell, runs = largest_held_push(holds, upper, cfg.limit_tol)
+    names = {"library_ekf": False, "library_truth": True}
+    jobs = {
+        name: (
+            robot,
+            partial(BalanceController, robot, library, use_truth=use_truth),
+            robot.head,
+            upper,
+            cfg.limit_tol,
+            cfg.limit_step,
+            cfg.hold_duration,
+            seed,
+        )
+        for name, use_truth in names.items()
+    }
+    for name, (value, fell, runs) in held_push_searches(jobs).items():
         held[name] = value
         held[f"{name}_falls_at"] = fell if math.isfinite(fell) else None
         held[f"{name}_runs"] = runs
@@ -475,6 +496,7 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
         section: :func:`three_link_section`'s results, with ``goals``.
         two_link_forward: The paper's two-link robot's forward head bisection limit [N].
     """
+    from rt_balance.experiments import _search_words
 
     def num(v: float | None, digits: int = 1) -> str:
         return "—" if v is None else f"{v:.{digits}f}"
@@ -527,9 +549,9 @@ def markdown(section: dict[str, Any], two_link_forward: float | None) -> list[st
         lines += [
             "",
             f"Held: the robot stands {held['hold_duration']:g} s under the constant push, "
-            "each model with its own default library; found by bisection to the resolution "
-            f"of the search (three-link, EKF: falls at {num(held['library_ekf_falls_at'])} N; "
-            f"true state: falls at {num(held['library_truth_falls_at'])} N).",
+            f"each model with its own default library; {_search_words(held)} (Three-link, "
+            f"EKF: falls at {num(held['library_ekf_falls_at'])} N; true state: falls at "
+            f"{num(held['library_truth_falls_at'])} N.)",
         ]
     twin_lib = section.get("yardstick_library")
     if twin_lib is not None:

@@ -62,6 +62,62 @@ def test_largest_held_push_finds_a_threshold_within_tol() -> None:
     assert largest_held_push(lambda p: False, 40.0, 1.0)[0] == 0.0
     with pytest.raises(ValueError):
         largest_held_push(lambda p: True, 0.0, 1.0)
+    with pytest.raises(ValueError):
+        largest_held_push(lambda p: True, 40.0, 1.0, step=0.0)
+
+
+def test_largest_held_push_scan_finds_a_fall_below_a_held_push() -> None:
+    # The three-link library's shape with the true state: a hole at 30-34 N below
+    # pushes held to 43.6 N. Bisection from 94 N never tries the hole; the scan does.
+    def held(p: float) -> bool:
+        return not (30.0 <= p <= 34.0) and p <= 43.6
+
+    value, fell, _ = largest_held_push(held, 94.0, 1.0)
+    assert 42.6 <= value <= 43.6 < fell
+    tried: list[float] = []
+
+    def logged(p: float) -> bool:
+        tried.append(p)
+        return held(p)
+
+    value, fell, runs = largest_held_push(logged, 94.0, 1.0, step=2.0)
+    assert (value, fell) == (29.0, 30.0) and runs == len(tried) == 16
+    assert all(held(p) for p in tried if p <= value)
+    assert tried[:15] == [2.0 * k for k in range(1, 16)]
+    # Monotone verdicts: the scan then bisects to the same bracket; a scan that
+    # holds everywhere ends at upper, its last point.
+    for limit in (3.2, 37.3, 59.9):
+        value, fell, _ = largest_held_push(lambda p, limit=limit: p <= limit, 80.0, 0.5, 4.0)
+        assert limit - 0.5 <= value <= limit < fell <= value + 0.5
+    value, fell, runs = largest_held_push(lambda p: True, 9.0, 1.0, step=4.0)
+    assert (value, fell, runs) == (9.0, math.inf, 3)
+
+
+def test_held_push_searches_side_by_side_give_what_each_gives_alone(robot: Robot) -> None:
+    from functools import partial
+
+    from rt_balance.experiments import held_push_searches
+
+    jobs = {
+        (use_truth, sign): (
+            robot,
+            partial(LqrGainScheduling, robot, use_truth=use_truth),
+            robot.head,
+            sign * 60.0,
+            6.0,
+            20.0,
+            2.0,
+            0,
+        )
+        for use_truth in (True, False)
+        for sign in (1, -1)
+    }
+    side_by_side = held_push_searches(jobs, workers=2)
+    assert side_by_side == held_push_searches(jobs, workers=1)
+    for value, fell, runs in side_by_side.values():
+        assert 0.0 < value < fell <= value + 6.0 and runs >= 2
+    # LQR gain scheduling given the truth falls near the paper's 36 N forward.
+    assert 20.0 <= side_by_side[True, 1][0] < side_by_side[True, 1][1] <= 40.0
 
 
 def test_run_cost_is_eq1_plus_terminal_value(robot: Robot) -> None:
@@ -268,6 +324,7 @@ def test_the_optimal_controllers_held_push_keeps_the_librarys_margins(
         Bound(),
         _Targets(robot, Cost.paper(robot)),
         (BalanceController, LqrGainScheduling, optimal),
+        workers=1,  # the stand-in and its log stay in this process
     )
     build = small_library.settings["build"]
     want = {"cop_margin": build["cop_margin"], "angle_margin": build["angle_margin"]}
