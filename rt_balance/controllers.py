@@ -526,6 +526,10 @@ class OptimalController(_Base):
         cop_margin: Margin [m] the solutions keep between the centre of pressure and
             the sole's edges (None: :func:`rt_balance.trajopt.optimal.optimal_trajectory`'s).
         angle_margin: Margin [rad] they keep from the joint limits (None: its).
+        min_increment: Smallest step of the solves' SQP continuation: finer
+            than the library build's and the limit search's (1/8), so that a
+            cold solve gives up later (from rest, 56.0 N at the head with the
+            library's margins is solved at 1/16, judged infeasible at 1/8).
         qp: The torque QP.
     """
 
@@ -539,13 +543,15 @@ class OptimalController(_Base):
         tolerance: tuple[float, float] = (0.5, 0.01),
         cop_margin: float | None = None,
         angle_margin: float | None = None,
+        min_increment: float = 1.0 / 16.0,
         qp: TorqueQP | None = None,
     ) -> None:
         from rt_balance.trajopt.optimal import optimal_trajectory
 
         self._solve = optimal_trajectory
         margins = {"cop_margin": cop_margin, "angle_margin": angle_margin}
-        self._margins = {name: value for name, value in margins.items() if value is not None}
+        self._options = {name: value for name, value in margins.items() if value is not None}
+        self._options["min_increment"] = min_increment
         self.horizon = int(horizon)
         self.tolerance = tolerance
         super().__init__(robot, use_truth=True, qp=qp)
@@ -572,7 +578,7 @@ class OptimalController(_Base):
                 (p_hat, r_hat),
                 self.horizon,
                 warm_start=self._plan,
-                **self._margins,
+                **self._options,
             )
             self.solves += 1
             if not np.all(np.isfinite(plan.us)) or not np.all(np.isfinite(plan.K)):

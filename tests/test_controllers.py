@@ -264,7 +264,7 @@ class FakePlan:
 def test_optimal_controller_follows_its_plan_and_solves_again_on_a_push_change():
     calls = []
 
-    def fake_solve(robot, x0, push, horizon, warm_start=None):
+    def fake_solve(robot, x0, push, horizon, warm_start=None, **options):
         calls.append((x0.copy(), push, warm_start))
         return FakePlan(x0, push, horizon)
 
@@ -297,7 +297,7 @@ def test_optimal_controller_plans_with_the_margins_it_is_given():
         ctrl = OptimalController(ROBOT, horizon=20, **kw)
         ctrl._solve = fake_solve
         ctrl.step(sim.reset(), sim.truth)
-        assert seen[-1] == kw
+        assert seen[-1] == {**kw, "min_increment": 1.0 / 16.0}
 
 
 @pytest.mark.slow

@@ -272,6 +272,22 @@ def test_near_limit_head_push_is_found_through_an_infeasible_qp(robot):
     assert time.perf_counter() - start < 30.0
 
 
+@pytest.mark.slow
+def test_a_finer_continuation_solves_what_a_coarse_one_gives_up(robot):
+    """56 N at the head from rest with the library's margins: the optimal
+    controller's cold solve. Its continuation reaches 62 % of the push with steps
+    down to 1/8 and gives it up; down to 1/16 it finds the trajectory, within
+    every limit (55.5 and 56.5 N are found at both)."""
+    problem = Problem.build(robot, np.zeros(robot.nx), (56.0, robot.head), 300, None, 0.003, 0.03)
+    coarse = solve_sqp(problem, tol=3e-3, rtol=1e-3)
+    assert coarse.status is Status.INFEASIBLE and "reached 62%" in coarse.message
+    fine = solve_sqp(problem, tol=3e-3, rtol=1e-3, min_increment=1.0 / 16.0)
+    assert fine.status is Status.FEASIBLE, fine.message
+    assert max(fine.violation.values()) <= 3e-3
+    with pytest.raises(ValueError):
+        solve_sqp(problem, min_increment=0.0)
+
+
 def test_stall_rule_needs_a_whole_window_of_crawling_steps():
     tol, small = 1e-8, 0.5 * _STALL_ALPHA
     crawl = [(small, 1.2)] * _STALL_WINDOW

@@ -29,7 +29,7 @@ from rt_balance.trajopt.problem import (
     Status,
     TrajectoryResult,
 )
-from rt_balance.trajopt.transcription import solve_sqp
+from rt_balance.trajopt.transcription import MIN_INCREMENT, solve_sqp
 
 __all__ = ["held_plan", "held_solve", "optimal_trajectory"]
 
@@ -66,6 +66,7 @@ def optimal_trajectory(
     max_iter: int = 100,
     cop_margin: float = COP_MARGIN,
     angle_margin: float = 0.0,
+    min_increment: float = MIN_INCREMENT,
 ) -> TrajectoryResult:
     """The optimal trajectory from x0 under a push, with its feedback gains.
 
@@ -83,6 +84,10 @@ def optimal_trajectory(
             the feedback has room).
         angle_margin: Margin [rad] it keeps from the joint-angle limits, which
             no torque limit protects at run time.
+        min_increment: Smallest step of the SQP initializer's continuation
+            (:data:`rt_balance.trajopt.transcription.MIN_INCREMENT`; finer gives
+            up later: from rest, 56.0 N at the head with the library's margins is
+            judged infeasible at 1/8 and solved at 1/16, 55.5 and 56.5 N at both).
 
     Returns:
         xs (N+1, nx), us (N, nu), K (N, nu, nx) with ``u = us[k] - K[k] (x - xs[k])``,
@@ -108,7 +113,7 @@ def optimal_trajectory(
         )
         message = f"warm-started {res.message}"
         return replace(res, solve_time=time.perf_counter() - start, message=message)
-    sqp = solve_sqp(problem, tol=_INIT_TOL, rtol=_INIT_RTOL)
+    sqp = solve_sqp(problem, tol=_INIT_TOL, rtol=_INIT_RTOL, min_increment=min_increment)
     log.info("SQP %s in %.2f s: %s", sqp.status, sqp.solve_time, sqp.message)
     if sqp.status is Status.INFEASIBLE:
         # The initializer's verdict: its QP found no trajectory meeting the limits.
@@ -129,7 +134,7 @@ def optimal_trajectory(
         )
     if sqp.feasible:
         # The initializer stopped early; finished, it is the answer (without gains).
-        sqp = solve_sqp(problem, sqp.xs, sqp.us)
+        sqp = solve_sqp(problem, sqp.xs, sqp.us, min_increment=min_increment)
         elapsed = time.perf_counter() - start
     if sqp.feasible:
         message = (

@@ -49,7 +49,7 @@ import scipy.sparse as sp
 from rt_balance.trajopt.interior_qp import InteriorPointQp
 from rt_balance.trajopt.problem import PathConstraints, Problem, Status, TrajectoryResult
 
-__all__ = ["solve_sqp"]
+__all__ = ["MIN_INCREMENT", "solve_sqp"]
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +74,12 @@ _MU_MIN = 1.0
 """Least l1 penalty weight of the merit."""
 _MEMORY = 4
 """Non-monotone line search: a step must improve on the worst of this many last merits."""
-_MIN_INCREMENT = 1.0 / 8.0
-"""Smallest step of the push fraction in the continuation before it gives up."""
+MIN_INCREMENT = 1.0 / 8.0
+"""Default smallest step of the push fraction in the continuation before it gives up.
+Finer finds more near the limit at a cost (``rt-balance reproduce``'s four bisection
+limits: 1/16 gives 70.3 against 69.7 N forward at the head and 78.1 against 77.2 N at
+0.353 m, in 449 s against 174 s), so the limit search and the library build keep this
+and :class:`rt_balance.controllers.OptimalController` asks for 1/16."""
 _STALL_WINDOW = 15
 _STALL_ALPHA = 1.0 / 32.0
 _STALL_RATIO = 0.9
@@ -388,6 +392,7 @@ def solve_sqp(
     tol: float = 1e-8,
     rtol: float = 1e-6,
     continuation: bool = True,
+    min_increment: float = MIN_INCREMENT,
 ) -> TrajectoryResult:
     """Solve the balance problem by SQP on its multiple-shooting transcription.
 
@@ -412,6 +417,8 @@ def solve_sqp(
         continuation: Approach a failed solve by the continuation below (False:
             the first verdict stands; for a guess near the answer, where the
             continuation's cold stages cost more than they can find).
+        min_increment: The continuation's smallest step of the push fraction
+            (:data:`MIN_INCREMENT`): finer gives up later.
 
     Returns:
         The trajectory with ``solver="sqp"`` and ``K`` all zeros. Its status is
@@ -432,16 +439,17 @@ def solve_sqp(
     Raises:
         ValueError: A guess of the wrong shape or not finite, or bad settings.
     """
-    if max_iter < 1 or not (tol > 0.0 and rtol >= 0.0):
+    if max_iter < 1 or not (tol > 0.0 and rtol >= 0.0 and 0.0 < min_increment <= 0.5):
         raise ValueError(
-            f"max_iter must be >= 1, tol > 0 and rtol >= 0, got {max_iter}, {tol}, {rtol}."
+            f"max_iter must be >= 1, tol > 0, rtol >= 0 and min_increment in (0, 1/2], got "
+            f"{max_iter}, {tol}, {rtol}, {min_increment}."
         )
     t0 = time.perf_counter()
     xs, us = _guess(problem, xs, us)
     res = _sqp(problem, xs, us, max_iter, tol, rtol)
     stuck = res.status is Status.MAX_ITERATIONS and max(res.violation.values()) > tol
     if continuation and (stuck or res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE)):
-        res = _continuation(problem, res, max_iter, tol, rtol)
+        res = _continuation(problem, res, max_iter, tol, rtol, min_increment)
     worst = max(res.violation.values())
     if res.status is Status.MAX_ITERATIONS and worst > tol:
         res = replace(
@@ -454,7 +462,12 @@ def solve_sqp(
 
 
 def _continuation(
-    problem: Problem, failed: TrajectoryResult, max_iter: int, tol: float, rtol: float
+    problem: Problem,
+    failed: TrajectoryResult,
+    max_iter: int,
+    tol: float,
+    rtol: float,
+    min_increment: float,
 ) -> TrajectoryResult:
     """Approach a problem whose SQP failed by a homotopy in its push and initial state.
 
@@ -465,7 +478,7 @@ def _continuation(
     towards 1, each stage from the last stage's solution: the increment doubles
     after a stage that ends feasible within ``_STAGE_MAX_ITER`` iterations and
     halves after one that does not. Once
-    it falls below ``_MIN_INCREMENT`` the problem is given up at the last s
+    it falls below ``min_increment`` the problem is given up at the last s
     reached: near the edge of what the robot survives that verdict is the
     SQP's, a statement about its iterates (the DDP warm-started from a
     neighbour can still find a trajectory).
@@ -473,7 +486,7 @@ def _continuation(
     iterations = failed.iterations
     reached, increment = 0.0, 0.5
     guess: tuple[np.ndarray, np.ndarray] | None = None
-    while increment >= _MIN_INCREMENT:
+    while increment >= min_increment:
         fraction = min(1.0, reached + increment)
         stage = problem if fraction == 1.0 else _scaled(problem, fraction)
         stage_iter = max_iter if fraction == 1.0 else min(max_iter, _STAGE_MAX_ITER)
