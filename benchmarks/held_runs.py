@@ -17,7 +17,8 @@ standing at the end.
 
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
 [--switch-band 0] (the library controller's ``switch_band`` [N]) [--update-first]
-(the estimator's ``PushImmSettings(predict_first=False)``) [--library FILE] (a
+(the estimator's ``PushImmSettings(predict_first=False)``) [--fx-allowance N]
+(its ``fx_model_std``) [--library FILE] (a
 library file of the sets' robot instead of its default; the sets must share
 one robot); the README's
 three-link count is ``--sets three_link --seeds 0 12``. A default library not
@@ -109,15 +110,17 @@ def _profile(robot: rb.Robot, kind: str, p: float, where: float | str) -> PushPr
     return PushProfile.constant(p, r)
 
 
-def held(job: tuple[str, tuple[str, float, float | str], int, float, bool, str | None]) -> bool:
+def held(
+    job: tuple[str, tuple[str, float, float | str], int, float, bool, float | None, str | None],
+) -> bool:
     """Whether one run of a set's case on one seed stands to the end."""
-    name, (kind, p, where), seed, band, update_first, library_file = job
+    name, (kind, p, where), seed, band, update_first, fx, library_file = job
     model, duration, _ = SETS[name]
     robot, library = _model(model, library_file)
     if kind == "sequence":
         duration = 6.5
     push = _profile(robot, kind, p, where)
-    estimator = PushImm(robot, PushImmSettings(predict_first=not update_first))
+    estimator = PushImm(robot, PushImmSettings(predict_first=not update_first, fx_model_std=fx))
     controller = BalanceController(robot, library, switch_band=band, estimator=estimator)
     trace = simulate(robot, controller, push, duration, seed=seed)
     return trace.balanced
@@ -130,10 +133,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--switch-band", type=float, default=0.0, metavar="N")
     parser.add_argument("--update-first", action="store_true")
+    parser.add_argument("--fx-allowance", type=float, default=None, metavar="N")
     parser.add_argument("--library", metavar="FILE", help="a library file of the sets' robot")
     args = parser.parse_args()
     if not args.switch_band >= 0.0:
         parser.error("--switch-band must be a non-negative push [N].")
+    if args.fx_allowance is not None and not args.fx_allowance >= 0.0:
+        parser.error("--fx-allowance must be a non-negative force [N].")
     names = list(dict.fromkeys(args.sets))
     if args.library and len({SETS[name][0] for name in names}) > 1:
         parser.error("--library needs sets of one robot.")
@@ -142,7 +148,7 @@ def main() -> None:
     seeds, band = range(*args.seeds), args.switch_band
     sets = [(name, case) for name in names for case in SETS[name][2]]
     jobs = [
-        (name, case, seed, band, args.update_first, args.library)
+        (name, case, seed, band, args.update_first, args.fx_allowance, args.library)
         for name, case in sets
         for seed in seeds
     ]
@@ -151,6 +157,8 @@ def main() -> None:
         results = pool.map(held, jobs, chunksize=1)
     print(f"machine: {machine()}; seeds {seeds.start}-{seeds.stop - 1}; ", end="")
     print(f"switch_band {band:g} N; predict_first {not args.update_first}; ", end="")
+    if args.fx_allowance is not None:
+        print(f"f_x allowance {args.fx_allowance:g} N; ", end="")
     print(f"library {args.library or 'default'}; ", end="")
     print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
     print()

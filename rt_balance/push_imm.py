@@ -269,6 +269,11 @@ class PushImmSettings:
             Taylor step (``omega T <= taylor_below``: the paper's robot) and
             0.3 N where it takes RK4 (the three-link human); see the module
             docstring.
+        fx_model_std: The ``f_x`` row's own allowance [N], or None: the same as
+            ``f_z``'s. Tried on the three-link human, whose ``f_x`` moves by
+            only 0.011 N per N of a head push at its onset (README, Status): 0
+            holds 24-32 N at the head on seed 0 where the default falls at
+            0.1 s, but its held set as many runs (71 of 84).
         force_bias_std: Standard deviation [N] of ``P0``'s offset of ``f_z`` (the
             sensor's offset and the model's weight error, which a standing robot
             cannot tell apart; module docstring).
@@ -310,6 +315,7 @@ class PushImmSettings:
     angle_noise: float = 0.01
     force_noise: float = 0.01
     force_model_std: float | None = None
+    fx_model_std: float | None = None
     force_bias_std: float = 5.0
     force_bias_walk: float = 0.001
     angle_curvature: bool = True
@@ -360,6 +366,9 @@ class PushImmSettings:
         allowance = self.force_model_std
         if allowance is not None and not (math.isfinite(allowance) and allowance >= 0.0):
             raise ValueError("PushImmSettings: force_model_std must be finite and >= 0, or None.")
+        fx = self.fx_model_std
+        if fx is not None and not (math.isfinite(fx) and fx >= 0.0):
+            raise ValueError("PushImmSettings: fx_model_std must be finite and >= 0, or None.")
 
 
 class PushImm:
@@ -405,8 +414,9 @@ class PushImm:
         if allowance is None:
             allowance = _SLOW_ALLOWANCE if slow else _STIFF_ALLOWANCE
         self._force_model_std = float(allowance)
-        force_var = s.force_noise**2 + allowance**2
-        self._T = np.diag(np.concatenate((np.full(nq, s.angle_noise**2), [force_var] * 2)))
+        fx = allowance if s.fx_model_std is None else s.fx_model_std
+        force_var = [s.force_noise**2 + fx**2, s.force_noise**2 + allowance**2]
+        self._T = np.diag(np.concatenate((np.full(nq, s.angle_noise**2), force_var)))
         # The force's curvature in the angles (2, nq, nq), at the unpushed equilibrium.
         self._curvature = np.zeros((2, nq, nq))
         if s.angle_curvature:

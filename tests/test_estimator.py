@@ -710,11 +710,17 @@ def test_the_force_allowance_follows_the_stances_fastest_mode():
         nq = robot.nq
         np.testing.assert_allclose(np.diag(imm.T)[nq:], 0.01**2 + want**2, rtol=1e-12)
         assert PushImm(robot, PushImmSettings(force_model_std=0.2)).force_model_std == 0.2
+        # f_x's own allowance changes that row only.
+        own = np.diag(PushImm(robot, PushImmSettings(fx_model_std=0.0)).T)
+        np.testing.assert_allclose(own[nq:], [0.01**2, 0.01**2 + want**2], rtol=1e-12)
+        np.testing.assert_array_equal(own[:nq], np.diag(imm.T)[:nq])
     with pytest.raises(ValueError, match="force_model_std"):
         PushImmSettings(force_model_std=-0.1)
-    for bad in (math.nan, math.inf):
+    for bad in (math.nan, math.inf, -0.1):
         with pytest.raises(ValueError, match="force_model_std"):
             PushImmSettings(force_model_std=bad)
+        with pytest.raises(ValueError, match="fx_model_std"):
+            PushImmSettings(fx_model_std=bad)
 
 
 def test_an_unknown_integrator_is_one_clear_error():
