@@ -1,0 +1,135 @@
+"""What a push's onset costs: pushes held when the controller learns the push late.
+
+The library controller with the true state, but told the push only from the
+``d``-th step of a constant head push on (a push of zero at the head before),
+against the same controller with the default estimator
+(:class:`rt_balance.push_imm.PushImm`). From standing with the push from t = 0
+(the report's protocol: 5 s holds, seed 0, the scan of
+:func:`rt_balance.experiments.largest_held_push`), each row the largest
+magnitude up to which every push tried was held, and the first that fell.
+
+Why ``d = 1`` bounds every estimator of these sensors: at the first
+measurement a push has moved only the ankle's ``f_x`` (upright at rest ``f_z``
+sees the accelerations only through the velocities, squared, and the angles
+have not moved), one number for two unknowns, the push's size and place; a
+forward push at the head and a backward one low on the torso give the same
+``f_x``, and they ask for ankle torques of opposite signs. So no estimator
+that is not told where pushes land can give the first step's torque; it can
+at best hedge. An estimator near the ``d = 1`` row is at the sensors' limit;
+the rows below show what each further step of doubt costs.
+
+Run: python benchmarks/onset_bound.py [--model paper] [--library FILE]
+[--delays 0 1 2 3] [--seed 0] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from multiprocessing import Pool
+
+import numpy as np
+from _timing import machine
+
+import rt_balance as rb
+from rt_balance.controllers import BalanceController
+from rt_balance.experiments import largest_held_push, simulate
+from rt_balance.library.store import TrajectoryLibrary
+from rt_balance.plant import PushProfile, Truth
+from rt_balance.robot import bundled_urdf
+
+SEARCH: dict[str, tuple[float, float, float]] = {
+    "paper": (84.0, -50.0, 4.0),
+    "three_link_human": (96.0, -66.0, 2.0),
+}
+"""Each model's search: the largest forward and backward push tried [N] (1.2
+times its bisection limits, as the report) and the scan's step [N] (the report's)."""
+
+HOLD, TOL = 5.0, 0.5
+"""The report's hold [s] and the searches' resolution [N]."""
+
+_MODELS: dict[str, tuple[rb.Robot, TrajectoryLibrary]] = {}
+"""The robot and library, loaded before the pool (its workers inherit them)."""
+
+
+class LatePush(BalanceController):
+    """The library controller on the true state, told the push only from step ``delay`` on.
+
+    Before that it is told a push of zero at the head, as an estimator that has
+    not yet seen the push would say.
+    """
+
+    name = "library, push told late"
+
+    def __init__(self, robot: rb.Robot, library: TrajectoryLibrary, delay: int) -> None:
+        self.delay = int(delay)
+        super().__init__(robot, library, use_truth=True)
+
+    def step(self, z: np.ndarray, truth: Truth | None = None) -> np.ndarray:
+        """As :meth:`BalanceController.step`, the push hidden for the first ``delay`` steps."""
+        if truth is not None and self.k < self.delay:
+            truth = dataclasses.replace(truth, p=0.0, r=self.robot.head)
+        return super().step(z, truth)
+
+
+def _model(name: str, library: str | None) -> tuple[rb.Robot, TrajectoryLibrary]:
+    if name not in _MODELS:
+        robot = rb.Robot.paper() if name == "paper" else rb.Robot.from_urdf(bundled_urdf(name))
+        if library:
+            _MODELS[name] = (robot, TrajectoryLibrary.load(library, robot))
+        else:
+            _MODELS[name] = (robot, TrajectoryLibrary.default(robot))
+    return _MODELS[name]
+
+
+def search(job: tuple[str, str | None, int | None, int, int]) -> tuple[float, float, int]:
+    """One search: ``(held, fell, runs)``; ``delay`` None is the default estimator."""
+    name, library, delay, sign, seed = job
+    robot, lib = _model(name, library)
+    if delay is None:
+        ctrl: BalanceController = BalanceController(robot, lib)
+    else:
+        ctrl = LatePush(robot, lib, delay)
+    forward, backward, step = SEARCH[name]
+
+    def held(p: float) -> bool:
+        push = PushProfile.constant(sign * p, robot.head)
+        return simulate(robot, ctrl, push, HOLD, seed=seed).balanced
+
+    return largest_held_push(held, forward if sign > 0 else -backward, TOL, step)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", choices=list(SEARCH), default="paper")
+    parser.add_argument("--library", metavar="FILE", help="a library file of the model")
+    parser.add_argument("--delays", nargs="+", type=int, default=[0, 1, 2, 3])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    if min(args.delays) < 0:
+        parser.error("--delays must be steps >= 0.")
+    _model(args.model, args.library)
+    rows: list[int | None] = [None, *dict.fromkeys(args.delays)]
+    jobs = [(args.model, args.library, d, sign, args.seed) for d in rows for sign in (1, -1)]
+    t0 = time.perf_counter()
+    with Pool(args.workers) as pool:
+        found = dict(zip(jobs, pool.map(search, jobs, chunksize=1), strict=True))
+    print(f"machine: {machine()}; model {args.model}; ", end="")
+    print(f"library {args.library or 'default'}; seed {args.seed}; ", end="")
+    print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
+    print()
+    print("| controller | forward: held (falls at) [N] | backward: held (falls at) [N] |")
+    print("|---|---|---|")
+    for d in rows:
+        label = "default estimator" if d is None else f"true state, push told from step {d}"
+        cells = []
+        for sign in (1, -1):
+            value, fell, _ = found[args.model, args.library, d, sign, args.seed]
+            cells.append(f"{sign * value:+.1f} ({sign * fell:+.1f})")
+        print(f"| {label} | {cells[0]} | {cells[1]} |")
+
+
+if __name__ == "__main__":
+    main()
