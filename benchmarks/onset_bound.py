@@ -8,15 +8,10 @@ against the same controller with the default estimator
 :func:`rt_balance.experiments.largest_held_push`), each row the largest
 magnitude up to which every push tried was held, and the first that fell.
 
-Why ``d = 1`` bounds every estimator of these sensors: at the first
-measurement a push has moved only the ankle's ``f_x`` (upright at rest ``f_z``
-sees the accelerations only through the velocities, squared, and the angles
-have not moved), one number for two unknowns, the push's size and place; a
-forward push at the head and a backward one low on the torso give the same
-``f_x``, and they ask for ankle torques of opposite signs. So no estimator
-that is not told where pushes land can give the first step's torque; it can
-at best hedge. An estimator near the ``d = 1`` row is at the sensors' limit;
-the rows below show what each further step of doubt costs.
+Why ``d = 1`` bounds every estimator of these sensors:
+:class:`rt_balance.controllers.PushToldLate`. An estimator near the ``d = 1``
+row is at the sensors' limit; the rows below it show what each further step
+of doubt costs.
 
 Run: python benchmarks/onset_bound.py [--model paper] [--library FILE]
 [--delays 0 1 2 3] [--seed 0] [--workers 2]
@@ -25,18 +20,16 @@ Run: python benchmarks/onset_bound.py [--model paper] [--library FILE]
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from multiprocessing import Pool
 
-import numpy as np
 from _timing import machine
 
 import rt_balance as rb
-from rt_balance.controllers import BalanceController
+from rt_balance.controllers import BalanceController, PushToldLate
 from rt_balance.experiments import largest_held_push, simulate
 from rt_balance.library.store import TrajectoryLibrary
-from rt_balance.plant import PushProfile, Truth
+from rt_balance.plant import PushProfile
 from rt_balance.robot import bundled_urdf
 
 SEARCH: dict[str, tuple[float, float, float]] = {
@@ -51,26 +44,6 @@ HOLD, TOL = 5.0, 0.5
 
 _MODELS: dict[str, tuple[rb.Robot, TrajectoryLibrary]] = {}
 """The robot and library, loaded before the pool (its workers inherit them)."""
-
-
-class LatePush(BalanceController):
-    """The library controller on the true state, told the push only from step ``delay`` on.
-
-    Before that it is told a push of zero at the head, as an estimator that has
-    not yet seen the push would say.
-    """
-
-    name = "library, push told late"
-
-    def __init__(self, robot: rb.Robot, library: TrajectoryLibrary, delay: int) -> None:
-        self.delay = int(delay)
-        super().__init__(robot, library, use_truth=True)
-
-    def step(self, z: np.ndarray, truth: Truth | None = None) -> np.ndarray:
-        """As :meth:`BalanceController.step`, the push hidden for the first ``delay`` steps."""
-        if truth is not None and self.k < self.delay:
-            truth = dataclasses.replace(truth, p=0.0, r=self.robot.head)
-        return super().step(z, truth)
 
 
 def _model(name: str, library: str | None) -> tuple[rb.Robot, TrajectoryLibrary]:
@@ -90,7 +63,7 @@ def search(job: tuple[str, str | None, int | None, int, int]) -> tuple[float, fl
     if delay is None:
         ctrl: BalanceController = BalanceController(robot, lib)
     else:
-        ctrl = LatePush(robot, lib, delay)
+        ctrl = PushToldLate(robot, lib, delay)
     forward, backward, step = SEARCH[name]
 
     def held(p: float) -> bool:

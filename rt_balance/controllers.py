@@ -17,6 +17,8 @@ for the recording. The laws:
 * :class:`LqrGainScheduling` (section VI's baseline): the LQR of the same
   criterion at the static equilibrium of the estimated push,
   ``u_des = u_eq - K (x_hat - x_eq)``, cached on a grid of pushes.
+* :class:`PushToldLate` (the estimator's yardstick): the library controller on
+  the true state, told the push only some steps after it began.
 * :class:`OptimalController` (Fig. 17's yardstick): the optimal trajectory for
   the true push from the true state, followed with its neighbouring-optimal
   gains (eq. 4) and solved again whenever the push changes. It is the one
@@ -48,6 +50,7 @@ __all__ = [
     "Controller",
     "LqrGainScheduling",
     "OptimalController",
+    "PushToldLate",
     "StepInfo",
     "TruthEstimate",
 ]
@@ -460,6 +463,41 @@ def _weighted_distances(
         d_a += wi * (ai - xi) ** 2
         d_b += wi * (bi - xi) ** 2
     return d_a, d_b
+
+
+class PushToldLate(BalanceController):
+    """The library controller on the true state, told the push only from step ``delay`` on.
+
+    Before that it is told a push of zero at the head, as an estimator that has
+    not yet seen the push would say. With ``delay = 1`` it bounds every
+    estimator of the paper's sensors (the README's Status): at a push's first
+    measurement only the ankle's ``f_x`` has moved (upright at rest ``f_z``
+    sees the accelerations only through the velocities, squared, and the
+    angles have not moved), one number for the push's size and place, and a
+    forward push at the head moves it as a backward one low on the torso does,
+    which asks for an ankle torque of the other sign. An estimator can only
+    hedge that first step's torque.
+
+    Args:
+        robot, library: As for :class:`BalanceController`.
+        delay: Steps [-] from a reset before the true push is told (>= 0).
+        **options: :class:`BalanceController`'s other options (``use_truth``
+            is always True).
+    """
+
+    name = "library, push told late"
+
+    def __init__(self, robot: Robot, library: Any, delay: int = 1, **options: Any) -> None:
+        if not (int(delay) == delay and delay >= 0):
+            raise ValueError(f"delay must be a whole number of steps >= 0, not {delay}.")
+        self.delay = int(delay)
+        super().__init__(robot, library, use_truth=True, **options)
+
+    def step(self, z: np.ndarray, truth: Truth | None = None) -> np.ndarray:
+        """As :meth:`BalanceController.step`, the push hidden for the first ``delay`` steps."""
+        if truth is not None and self.k < self.delay:
+            truth = Truth(truth.x, 0.0, self.robot.head)
+        return super().step(z, truth)
 
 
 class LqrGainScheduling(_Base):

@@ -123,7 +123,9 @@ class ExperimentConfig:
         limit_step: Spacing of that search's upward scan [N] (None: bisection alone;
             see :func:`largest_held_push`).
         bisection_tol: Resolution of the recoverable-push limit [N].
-        limit_controllers: Controllers whose largest held push is searched.
+        limit_controllers: Controllers whose largest held push is searched
+            (``library_late``: :class:`rt_balance.controllers.PushToldLate`, the
+            push told one step late, what any estimator of the sensors can reach).
         compute_limits: Find bisection limits missing from the cache (they cost many
             trajectory optimisations); False (quick) uses the cached ones only and
             goes without the others.
@@ -150,6 +152,7 @@ class ExperimentConfig:
         "lqr_ekf",
         "library_truth",
         "library_ekf",
+        "library_late",
         "optimal_truth",
     )
     compute_limits: bool = True
@@ -800,7 +803,12 @@ def reproduce(
     Raises:
         ValueError: ``out_dir`` cannot be written.
     """
-    from rt_balance.controllers import BalanceController, LqrGainScheduling, OptimalController
+    from rt_balance.controllers import (
+        BalanceController,
+        LqrGainScheduling,
+        OptimalController,
+        PushToldLate,
+    )
 
     t_start = time.perf_counter()
     cfg = ExperimentConfig.for_run(bool(quick))
@@ -878,7 +886,7 @@ def reproduce(
                 cfg,
                 limits,
                 targets,
-                (BalanceController, LqrGainScheduling, OptimalController),
+                (BalanceController, LqrGainScheduling, OptimalController, PushToldLate),
             )
         with stages.stage("fig17: library against optimal at r = 0.353 m"):
             results["fig17"] = _fig17(
@@ -976,20 +984,23 @@ def _limits(
     cfg: ExperimentConfig,
     limits: _Limits,
     targets: _Targets,
-    controllers: tuple[Any, Any, Any],
+    controllers: tuple[Any, Any, Any, Any],
     workers: int | None = None,
 ) -> dict[str, Any]:
     """Largest constant head push held by each controller, forward and backward.
 
-    ``controllers``: the library controller's, LQR gain scheduling's and the
-    optimal controller's classes. The optimal controller (``optimal_truth``:
-    the optimal trajectory for the true push from the true state, followed
-    with its gains) keeps the library's execution margins, so that it stands
-    for the best the library could be on the simulated robot. The searches run
+    ``controllers``: the library controller's, LQR gain scheduling's, the
+    optimal controller's and :class:`rt_balance.controllers.PushToldLate`'s
+    classes (``library_late``: the true state with the push told one step
+    late, the bound on what an estimator of the sensors can hold). The optimal
+    controller (``optimal_truth``: the optimal trajectory for the true push
+    from the true state, followed with its gains) keeps the library's
+    execution margins, so that it stands for the best the library could be on
+    the simulated robot. The searches run
     side by side (:func:`held_push_searches`, ``workers`` processes), the
     optimal controller's first (each of its runs solves a trajectory).
     """
-    balance, lqr_gs, optimal = controllers
+    balance, lqr_gs, optimal, told_late = controllers
     build = library.settings.get("build", {})
     margins = {"cop_margin": build.get("cop_margin"), "angle_margin": build.get("angle_margin")}
     out: dict[str, Any] = {"r": robot.head, "hold_duration": cfg.hold_duration}
@@ -1001,6 +1012,7 @@ def _limits(
         "lqr_ekf": partial(lqr_gs, robot, use_truth=False),
         "library_truth": partial(balance, robot, library, use_truth=True),
         "library_ekf": partial(balance, robot, library, use_truth=False),
+        "library_late": partial(told_late, robot, library, 1),
     }
     directions = (("forward", 1), ("backward", -1))
     bounds = {direction: limits.get(robot.head, sign) for direction, sign in directions}
@@ -1241,7 +1253,14 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
         f"holds {fwd.get('library_truth', math.nan):.1f} N given the true state: the paper's "
         "figure needs a foot or fall rule it does not state (ours: a 0.2 m sole, the ankle at "
         "sole height, any CoP excursion past an edge is a fall). The gap between the true "
-        "state and the estimator is the price of estimation.",
+        "state and the estimator is the price of estimation"
+        + (
+            f"; told the push one step late the true state holds {fwd['library_late']:.1f} N, "
+            "the most an estimator that must find where the push lands can hold (the section "
+            "on the largest push held)."
+            if "library_late" in fwd
+            else "."
+        ),
     )
 
     def used(mode: str) -> float | None:
@@ -1356,6 +1375,7 @@ def _limits_markdown(results: dict[str, Any]) -> list[str]:
         ("lqr_ekf", "LQR gain scheduling, estimator"),
         ("library_truth", "library controller, true state"),
         ("library_ekf", "library controller, estimator"),
+        ("library_late", "library controller, true state, push told one step late"),
         ("optimal_truth", _optimal_label(lim.get("optimal_truth_margins", {}))),
     ):
         if name not in fwd:
@@ -1377,6 +1397,7 @@ def _limits_markdown(results: dict[str, Any]) -> list[str]:
             ("lqr_ekf", "LQR, estimator"),
             ("library_truth", "library, true state"),
             ("library_ekf", "library, estimator"),
+            ("library_late", "library, push told late"),
             ("optimal_truth", "optimal, true state"),
         )
         if name in entry and entry["bisection"] is not None and entry[name] > entry["bisection"]
@@ -1391,6 +1412,23 @@ def _limits_markdown(results: dict[str, Any]) -> list[str]:
             "optimiser's semi-implicit Euler step, and judged by the fall test rather than the "
             "optimiser's tolerances). The limit is then a lower bound on what can be "
             "recovered, not an upper one.",
+        ]
+    if "library_late" in fwd and "library_ekf" in fwd:
+        shares = [
+            _share(e["library_ekf"] / e["library_late"] if e["library_late"] else None)
+            for e in (fwd, bwd)
+        ]
+        lines += [
+            "",
+            "Told the push one step late, the library controller on the true state holds "
+            f"{fwd['library_late']:.1f} N forward and {bwd['library_late']:.1f} N backward; "
+            f"with the estimator it holds {shares[0]} and {shares[1]} of that. That row bounds "
+            "every estimator of these sensors: at a push's first measurement only the ankle's "
+            "f_x has moved (upright at rest f_z sees the accelerations only through the "
+            "velocities, squared, and the angles have not moved), one number for the push's "
+            "size and place, and a forward push at the head moves it as a backward one low on "
+            "the torso does, which asks for an ankle torque of the other sign. The first "
+            "step's torque can only hedge; what an estimator loses beyond that row is its own.",
         ]
     return lines
 

@@ -13,6 +13,7 @@ from rt_balance.controllers import (
     Controller,
     LqrGainScheduling,
     OptimalController,
+    PushToldLate,
 )
 from rt_balance.cost import Cost, lqr
 from rt_balance.estimator import Ekf
@@ -248,6 +249,51 @@ def test_use_truth_without_a_truth_is_a_wiring_error(small_library):
     ctrl = BalanceController(ROBOT, small_library, use_truth=True)
     with pytest.raises(ValueError, match="no truth"):
         ctrl.step(np.zeros(4))
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_push_told_late_is_told_a_zero_push_for_its_delay(small_library, delay):
+    """PushToldLate: the first ``delay`` steps see the true state with a zero push at
+    the head, and give the command the true-state controller gives for that; from
+    then on the true push."""
+    late = PushToldLate(ROBOT, small_library, delay)
+    told = BalanceController(ROBOT, small_library, use_truth=True)
+    x = np.array([0.01, -0.02, 0.05, 0.1])
+    for k in range(delay + 2):
+        truth = Truth(x, 15.0, 0.4)
+        u = late.step(np.zeros(4), truth)
+        est = late.estimate
+        seen = Truth(x, 0.0, HEAD) if k < delay else truth
+        assert (est.p, est.r) == (seen.p, seen.r)
+        np.testing.assert_array_equal(u, told.step(np.zeros(4), seen))
+        x = ROBOT.step(x, u, 15.0, 0.4)
+
+
+def test_push_told_late_refuses_a_bad_delay(small_library):
+    for delay in (-1, 0.5):
+        with pytest.raises(ValueError, match="delay"):
+            PushToldLate(ROBOT, small_library, delay)
+
+
+def test_one_step_of_doubt_costs_a_push_the_true_state_holds(default_library):
+    """The estimator's yardstick: 60 N at the head, held with the true state from
+    the first step (the report's scan holds every push to 62.0 N, seed 0), falls
+    when the push is told one step late (every push to 57.0 N)."""
+    push = PushProfile.constant(60.0, HEAD)
+    on_time = run(
+        SimulatedRobot(ROBOT, push, seed=0),
+        BalanceController(ROBOT, default_library, use_truth=True),
+        500,
+        robot=ROBOT,
+    )
+    late = run(
+        SimulatedRobot(ROBOT, push, seed=0),
+        PushToldLate(ROBOT, default_library, 1),
+        500,
+        robot=ROBOT,
+    )
+    assert on_time.balanced, on_time.reason
+    assert not late.balanced
 
 
 class FakePlan:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rt_balance.controllers import BalanceController, LqrGainScheduling
+from rt_balance.controllers import BalanceController, LqrGainScheduling, PushToldLate
 from rt_balance.cost import Cost, lqr
 from rt_balance.experiments import largest_held_push, reproduce, run_cost, simulate
 from rt_balance.library.build import BuildSettings, build_library
@@ -323,7 +323,7 @@ def test_the_optimal_controllers_held_push_keeps_the_librarys_margins(
         cfg,
         Bound(),
         _Targets(robot, Cost.paper(robot)),
-        (BalanceController, LqrGainScheduling, optimal),
+        (BalanceController, LqrGainScheduling, optimal, PushToldLate),
         workers=1,  # the stand-in and its log stay in this process
     )
     build = small_library.settings["build"]
@@ -336,3 +336,26 @@ def test_the_optimal_controllers_held_push_keeps_the_librarys_margins(
     text = "\n".join(_limits_markdown(results))
     assert "the library's margins: CoP 3 mm, joints 0.03 rad" in text
     assert "The optimal controller follows the optimum itself" in text
+
+
+def test_the_limits_section_sets_the_estimator_beside_the_push_told_late() -> None:
+    """The report's library_late row, and the estimator's share of it."""
+    from rt_balance.experiments import _limits_markdown
+
+    def entry(bound: float, late: float, ekf: float) -> dict:
+        out: dict = {"bisection": bound}
+        for name, value in (("library_late", late), ("library_ekf", ekf)):
+            out[name], out[f"{name}_falls_at"] = value, value + 0.5
+            out[f"{name}_fraction_of_bisection"] = value / bound
+        return out
+
+    lim = {
+        "r": 0.653,
+        "hold_duration": 5.0,
+        "forward": entry(69.7, 57.0, 60.5),
+        "backward": entry(41.9, 37.0, 34.5),
+    }
+    text = "\n".join(_limits_markdown({"limits": lim, "config": {"limit_tol": 0.5}}))
+    assert "| library controller, true state, push told one step late | 57.0 | 57.5 |" in text
+    assert "holds 57.0 N forward and 37.0 N backward" in text
+    assert "with the estimator it holds 106% and 93% of that" in text
