@@ -16,8 +16,17 @@ with u_prev applied), and ``m`` a centre-of-pressure margin [m] for the
 remaining error. The torque is held for 10 ms while the state moves, and
 the centre of pressure drifts with it (by several millimetres near the toe in
 a hard recovery): the same three foot rows are imposed at the end of the step
-too, on ``x(k+1|k) = f(x_hat, u)`` of eq. (2), with the ankle force there
-linearised in ``u`` about ``u_prev`` (``_end`` rows). The QP is proxsuite's
+too, on the state the held torque reaches, the Taylor step of
+:meth:`Robot.predict_derivatives` (``q + T v + T^2/2 a + T^3/6 j``, ``v + T a
++ T^2/2 j``, the jerk ``j`` from the ABA derivatives at hand), with the ankle
+force there linearised in ``u`` about ``u_prev`` (``_end`` rows; the state's
+slopes ``T^2/2 M^-1`` and ``T M^-1``). Not on the optimiser's semi-implicit
+Euler step of eq. (2), whose ``q + T v + T^2 a`` moves the angles twice as
+far. At the library's first torque under the 62.5 N head push, the end
+state's centre of pressure against the 1 kHz plant's: 0.003 mm off (Euler
+1.09 mm) from standing, 0.05 mm (Euler 4.0 mm) from ``(0.02, -0.3)`` rad
+moving at ``(0.4, -2.0)`` rad/s, 1.1 mm (Euler 33 mm) from ``(0.05, -0.8)``
+rad at ``(0.2, -3.0)`` rad/s. The QP is proxsuite's
 dense solver, warm-started from the previous step; the box sits in the ``C``
 rows (proxsuite's box mode breaks warm starts). proxsuite's warm start has one
 more trap: when a limit loosens, the previous point and its multipliers pass
@@ -83,7 +92,7 @@ from rt_balance.robot import (
     Foot,
     Robot,
     _com_force_kernel,
-    _euler_state_kernel,
+    _taylor_state_kernel,
     _torque_terms_kernel,
 )
 from rt_balance.trajopt.problem import F_Z_MIN
@@ -224,12 +233,13 @@ class _Linearisation:
         du0: (2, nu) its slope df/du [N per N m], ``m J_com M^-1`` (rows x, z).
         a0: (nv,) joint accelerations [rad/s^2] at x with ``u_prev`` applied.
         minv0: (nv, nu) their slope ``M^-1``.
-        f1, du1: (2,), (2, nu) the ankle force at the end of the step,
-            ``x1 = f(x, u_prev)`` of eq. (2), and its total derivative in u,
-            ``df/dq dq1/du + df/dv dv1/du + df/du`` with ``dv1/du = T M^-1``
-            and ``dq1/du = T^2 M^-1`` of the semi-implicit Euler step (what
-            :meth:`Robot.ankle_force_derivatives` at x1 chained with
-            :meth:`Robot.step_derivatives` at x give). Only with ``end``.
+        f1, du1: (2,), (2, nu) the ankle force at the end of the step, at
+            ``x1``, the Taylor step with ``u_prev`` held
+            (:func:`rt_balance.robot._taylor_state_kernel`), and its total
+            derivative in u, ``df/dq dq1/du + df/dv dv1/du + df/du`` with
+            ``dv1/du = T M^-1`` and ``dq1/du = T^2/2 M^-1`` (the jerk's own
+            slope left out: what :meth:`Robot.ankle_force_derivatives` at x1
+            chained with those slopes gives). Only with ``end``.
 
     The force and its slopes are what :meth:`Robot.ankle_force_derivatives`
     gives (to about 1e-13 of each row's largest entry), from Pinocchio's ABA
@@ -783,9 +793,10 @@ def _start_kernel(
     overwritten by its next call: copied into ``a0`` and ``minv0`` (nv, nu)),
     the ankle force ``f`` (2,) [N] and its slope ``du`` (2, nu), the columns in
     u of :func:`rt_balance.robot._com_force_kernel`'s Jacobian (into the
-    scratch ``jac_a`` (nv, width), ``jac`` (2, width)); with ``end``, ``x1 =
-    f(x, u_prev)`` (eq. 2) and at x1 the ``q``, ``v``, ``tau`` (nq,), ``w``
-    (nq, nq + 2) of :func:`rt_balance.robot._torque_terms_kernel`.
+    scratch ``jac_a`` (nv, width), ``jac`` (2, width)); with ``end``, the
+    Taylor step's ``x1`` (from ``jac_a``) and at x1 the ``q``, ``v``,
+    ``tau`` (nq,), ``w`` (nq, nq + 2) of
+    :func:`rt_balance.robot._torque_terms_kernel`.
 
     Returns:
         False if x1 is not finite (its entries' sum), else True.
@@ -801,7 +812,7 @@ def _start_kernel(
             du[row, c] = jac[row, 2 * n + c]
     if not end:
         return True
-    _euler_state_kernel(x, a0, T, x1)
+    _taylor_state_kernel(x, a0, jac_a, T, x1)
     total = 0.0
     for i in range(x1.shape[0]):
         total += x1[i]
@@ -835,8 +846,8 @@ def _end_kernel(
     ``du = df/dq dq1/du + df/dv dv1/du + df/du`` (2, nu) at x1, from
     :func:`rt_balance.robot._com_force_kernel` there (ABA's ``a``, ``a_q``,
     ``a_v``, ``minv`` at x1 and the push's ``w``; scratch ``jac_a``, ``jac``)
-    and the semi-implicit Euler step's ``dv1/du = T M^-1``, ``dq1/du = T^2
-    M^-1`` from ``minv0`` (nv, nu) at the start.
+    and the slopes ``dv1/du = T M^-1``, ``dq1/du = T^2/2 M^-1`` of the
+    step with the accelerations held, from ``minv0`` (nv, nu) at the start.
     """
     n, nu = minv0.shape
     _com_force_kernel(q, v, a, segments, a_q, a_v, minv, w, p, weight, jac_a, f, jac)
@@ -844,7 +855,9 @@ def _end_kernel(
         for c in range(nu):
             acc = jac[row, 2 * n + c]
             for m in range(n):
-                acc += jac[row, m] * (T * T * minv0[m, c]) + jac[row, n + m] * (T * minv0[m, c])
+                acc += jac[row, m] * (0.5 * T * T * minv0[m, c]) + jac[row, n + m] * (
+                    T * minv0[m, c]
+                )
             du[row, c] = acc
 
 

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog, minimize
 
 import rt_balance as rb
+from rt_balance.plant import PushProfile, SimulatedRobot
 from rt_balance.torque_qp import TorqueQP, foot_rows, foot_rows_end
 from rt_balance.trajopt.problem import F_Z_MIN
 
@@ -33,13 +34,25 @@ def independent_rows(x, p, r, margin=0.0):
     return G, h
 
 
+def end_state(x, u, p, r, u_prev):
+    """The QP's state at the end of the step: the Taylor step with u_prev held
+    (Robot.predict_derivatives), moved by the slopes of the step with the
+    accelerations held, dq1/du = T^2/2 M^-1 and dv1/du = T M^-1 (Robot.acceleration
+    at u and u_prev: the accelerations are exactly affine in u)."""
+    T = ROBOT.T
+    x1 = ROBOT.predict_derivatives(x, u_prev, p, r, integrator="taylor").x_next
+    da = ROBOT.acceleration(x, u, p, r) - ROBOT.acceleration(x, u_prev, p, r)
+    return x1 + np.concatenate((0.5 * T * T * da, T * da))
+
+
 def end_rows(x, p, r, margin, u_prev):
-    """The same rows at the end of the step, f(step(x, u), u), by central differences at u_prev."""
+    """The same rows at the end of the step, f(x1(u), u) on the QP's end state, by
+    central differences at u_prev."""
     foot = ROBOT.foot
     nu = ROBOT.nu
 
     def force(u):
-        return ROBOT.ankle_force(ROBOT.step(x, u, p, r), u, p, r)
+        return ROBOT.ankle_force(end_state(x, u, p, r, u_prev), u, p, r)
 
     f0 = force(u_prev)
     eps = 1e-4
@@ -327,18 +340,44 @@ def test_a_single_active_row_skips_proxsuite():
     check_limits(res.u, x, 0.0, ROBOT.head)
 
 
+@pytest.mark.parametrize(
+    "x, within",
+    [(np.zeros(4), 1e-5), (np.array([0.02, -0.3, 0.4, -2.0]), 1e-4)],
+)
+def test_the_end_rows_see_the_centre_of_pressure_the_plant_reaches(x, within):
+    """The end-of-step rows at the torque they are linearised at put the centre of
+    pressure where the 1 kHz plant holding that torque puts it: from standing
+    under the 62.5 N head push at the library's first torque 0.003 mm off, from
+    a state moving fast 0.05 mm; the optimiser's Euler step would put it 1.1 and
+    4.0 mm off."""
+    p, r = 62.5, ROBOT.head
+    u = np.array([46.5946, -103.5016])  # the library's first torque under 62.5 N
+    A, b = foot_rows_end(ROBOT, x, u, p, r)
+    f_z = b[2] - A[2] @ u + F_Z_MIN
+    cop_rows = ROBOT.foot.toe - (b[0] - A[0] @ u) / f_z
+    plant = SimulatedRobot(ROBOT, PushProfile.constant(p, r), noise_std=0.0, x0=x)
+    plant.apply(u)
+    cop_plant = ROBOT.cop(plant.truth.x, u, p, r)
+    assert cop_rows == pytest.approx(cop_plant, abs=within)
+    assert abs(ROBOT.cop(ROBOT.step(x, u, p, r), u, p, r) - cop_plant) > 1e-3
+
+
 @settings(max_examples=50, deadline=None)
 @given(x=states, push=pushes, u_prev=torques, offset=torques)
 def test_rows_follow_the_robots_force_and_step_derivatives(x, push, u_prev, offset):
     """The QP's own linearisation gives the rows of Robot.ankle_force_derivatives chained
-    with Robot.step_derivatives (the end of the step: df/dx dx1/du + df/du at x1)."""
+    with the end state's slopes (the end of the step: df/dx dx1/du + df/du at the Taylor
+    step's x1, with dq1/du = T^2/2 M^-1 and dv1/du = T M^-1, half and all of
+    Robot.step_derivatives')."""
     p, r = push
     u_prev = np.clip(u_prev, -ROBOT.u_max, ROBOT.u_max)
     f_offset = 0.01 * offset
-    step = ROBOT.step_derivatives(x, u_prev, p, r)
+    x1 = ROBOT.predict_derivatives(x, u_prev, p, r, integrator="taylor").x_next
+    x1_du = ROBOT.step_derivatives(x, u_prev, p, r).fu.copy()
+    x1_du[: ROBOT.nq] *= 0.5
     for rows, d, du in (
         (foot_rows, ROBOT.ankle_force_derivatives(x, u_prev, p, r), None),
-        (foot_rows_end, ROBOT.ankle_force_derivatives(step.x_next, u_prev, p, r), step.fu),
+        (foot_rows_end, ROBOT.ankle_force_derivatives(x1, u_prev, p, r), x1_du),
     ):
         slope = d.du if du is None else d.dx @ du + d.du
         c = d.f + f_offset - slope @ u_prev  # f(u) = c + slope u
