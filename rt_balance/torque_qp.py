@@ -102,6 +102,8 @@ __all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "joint_rows", "
 log = logging.getLogger(__name__)
 
 _INF = 1e20
+RELINEARISE_MOVE = 0.5
+"""How far [N m] an answer must move a torque from ``u_prev`` for ``relinearise``."""
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _STATUS = {
     proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED: "solved",
@@ -394,6 +396,18 @@ class TorqueQP:
             60 N recovery from the hip bend it needs (the ankle then left its
             range), 30 and 60 hold every push of tests/test_controllers.py.
         joint_margin: Distance [rad] the joint rows keep from each joint limit.
+        relinearise: When the answer moved the torque more than
+            :data:`RELINEARISE_MOVE` from ``u_prev``, linearise the end rows
+            again at it and solve once more (off by default). The end rows are
+            first order in ``u - u_prev``, and a recovery's first torque moves
+            by 100 N m: from standing under the 62.5 N head push the library's
+            first torque passes them, and the plant's foot tilts 0.14 mm past
+            the toe at the step's end. With the true state this lifts the
+            largest head push the library controller holds (seed 0, the
+            report's scan) from 62.0 to 66.5 N, 95 % of the bisection limit;
+            with the default estimator it holds fewer runs (129 against 135
+            of 150: head pushes of 40-62 and -20 to -34 N, seeds 0-9), whose
+            state errors the tighter rows no longer absorb (README, Status).
 
     Attributes:
         fallbacks: Number of solves that fell back to the exact projection.
@@ -414,6 +428,7 @@ class TorqueQP:
         one_row: bool = True,
         brake: float | None = 30.0,
         joint_margin: float = 0.01,
+        relinearise: bool = False,
     ) -> None:
         if not 0.0 <= cop_margin < 0.5 * min(robot.foot.toe, -robot.foot.heel):
             raise ValueError(f"cop_margin {cop_margin} m must lie in [0, a half of the sole).")
@@ -428,6 +443,7 @@ class TorqueQP:
         self.tightening = float(tightening)
         self.end_rows = bool(end_rows)
         self.one_row = bool(one_row)
+        self.relinearise = bool(relinearise)
         nu = robot.nu
         self.names = limit_names(robot)
         self._n_rows = 6 + 2 * robot.nq
@@ -530,24 +546,57 @@ class TorqueQP:
             measured = None if f_measured is None else _finite(f_measured, 2)
         except (ValueError, TypeError):
             return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
+        u, status, fallback, rows = self._answer(des, bad, x_hat, measured, prev)
+        if self.relinearise and rows and not fallback and not bad:
+            moved = max(abs(a - c) for a, c in zip(u.tolist(), prev.tolist(), strict=True))
+            if moved > RELINEARISE_MOVE:
+                # The end rows again, linearised at this answer (the rows at the
+                # estimate are exactly affine in u: the same rows).
+                if measured is not None:
+                    measured = measured + lin.du0 @ (u - prev)
+                try:
+                    lin.at(x_hat, u, p_hat, r_hat, True)
+                except ValueError:
+                    pass  # an end state that is not finite: the first answer stands
+                else:
+                    u, status, fallback, rows = self._answer(des, bad, x_hat, measured, u.copy())
+        A, b = (self._A, self._b) if rows else (None, None)
+        return self._finish(u, status, fallback, A, b, t0)
+
+    def _answer(
+        self,
+        des: np.ndarray,
+        bad: bool,
+        x_hat: np.ndarray,
+        measured: np.ndarray | None,
+        prev: np.ndarray,
+    ) -> tuple[np.ndarray, str, bool, bool]:
+        """The rows at the linearisation in ``_lin`` (about ``prev``) and the answer.
+
+        Returns:
+            ``(u, status, fallback, rows)``: the command (an array of its own),
+            the status and fallback of :class:`QpResult`, and whether the rows
+            could be built (False: ``u`` is :meth:`_nominal`'s).
+        """
+        lin = self._lin
         f1, du1 = (lin.f1, lin.du1) if self.end_rows else (lin.f0, lin.du0)
         A, b = self._A, self._b
         t = self.tightening
         where = _anchored_rows_kernel(
             lin.f0, lin.du0, f1, du1, self._no_force if measured is None else measured,
             measured is not None, prev, self._foot, x_hat, lin.a0, lin.minv0, self._stops,
-            A, b, des, u_max, t,
+            A, b, des, self._u_max, t,
         )  # fmt: skip
         if where == _BAD_ROWS:
-            return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
+            return self._nominal(des), "bad_input", True, False
         if where == _INSIDE:
             # Already inside every limit: u_des is the minimiser.
-            return self._finish(des, "bad_input" if bad else "solved", bad, A, b, t0)
+            return des, "bad_input" if bad else "solved", bad, True
         u, status = self._proxsuite(des, A, b)
         if bad:
             status = "bad_input"
         if status == "solved":
-            return self._finish(u, status, False, A, b, t0)
+            return u, status, False, True
         h, box = b - t, self._box
         projected = _project(des, A, h, box)
         if projected is None:
@@ -558,7 +607,7 @@ class TorqueQP:
             status = "end_infeasible" if projected is not None else "infeasible"
         if projected is None:
             projected = _least_violation(des, A[:3], h[:3], box)
-        return self._finish(projected, status, True, A, b, t0)
+        return projected, status, True, True
 
     def _proxsuite(self, u_des: np.ndarray, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, str]:
         """The QP's answer and status, for a ``u_des`` that breaks some limit.

@@ -362,6 +362,40 @@ def test_the_end_rows_see_the_centre_of_pressure_the_plant_reaches(x, within):
     assert abs(ROBOT.cop(ROBOT.step(x, u, p, r), u, p, r) - cop_plant) > 1e-3
 
 
+def test_relinearised_end_rows_keep_the_plants_foot_flat_at_a_recoverys_first_torque():
+    """From standing under the 62.5 N head push the library's first torque moves the
+    torque by 100 N m: the end rows linearised at u_prev pass it, and the 1 kHz
+    plant's centre of pressure ends the step past the toe; linearised again at that
+    answer (relinearise) the command keeps it on the sole."""
+    p, r = 62.5, ROBOT.head
+    x, u_prev = np.zeros(4), np.zeros(2)
+    u_des = np.array([46.5946, -103.5016])
+
+    def end_cop(u):
+        plant = SimulatedRobot(ROBOT, PushProfile.constant(p, r), noise_std=0.0)
+        plant.apply(u)
+        return ROBOT.cop(plant.truth.x, u, p, r)
+
+    once = TorqueQP(ROBOT).solve(u_des, x, p, r, u_prev)
+    twice = TorqueQP(ROBOT, relinearise=True).solve(u_des, x, p, r, u_prev)
+    assert np.array_equal(once.u, u_des) and end_cop(once.u) > ROBOT.foot.toe
+    assert "toe_end" in twice.active and not twice.fallback
+    assert ROBOT.foot.toe - 0.002 < end_cop(twice.u) <= ROBOT.foot.toe
+    check_limits(twice.u, x, p, r)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(u_des=torques, x=states, push=pushes, u_prev=torques)
+def test_relinearised_output_meets_every_limit_at_the_estimate(u_des, x, push, u_prev):
+    p, r = push
+    u_prev = np.clip(u_prev, -ROBOT.u_max, ROBOT.u_max)
+    res = TorqueQP(ROBOT, relinearise=True).solve(u_des, x, p, r, u_prev)
+    assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= ROBOT.u_max)
+    if feasible(x, p, r, 0.001):
+        assert res.status != "infeasible"
+        check_limits(res.u, x, p, r)
+
+
 @settings(max_examples=50, deadline=None)
 @given(x=states, push=pushes, u_prev=torques, offset=torques)
 def test_rows_follow_the_robots_force_and_step_derivatives(x, push, u_prev, offset):
