@@ -8,10 +8,9 @@ against the same controller with the default estimator
 :func:`rt_balance.experiments.largest_held_push`), each row the largest
 magnitude up to which every push tried was held, and the first that fell.
 
-Why ``d = 1`` bounds every estimator of these sensors:
-:class:`rt_balance.controllers.PushToldLate`. An estimator near the ``d = 1``
-row is at the sensors' limit; the rows below it show what each further step
-of doubt costs.
+Why ``d = 1`` is the estimator's yardstick, and why it is not a strict bound:
+:class:`rt_balance.controllers.PushToldLate`. The rows below it show what each
+further step of doubt costs.
 
 Run: python benchmarks/onset_bound.py [--model paper] [--library FILE]
 [--delays 0 1 2 3] [--seed 0] [--workers 2]

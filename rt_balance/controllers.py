@@ -469,14 +469,18 @@ class PushToldLate(BalanceController):
     """The library controller on the true state, told the push only from step ``delay`` on.
 
     Before that it is told a push of zero at the head, as an estimator that has
-    not yet seen the push would say. With ``delay = 1`` it bounds every
-    estimator of the paper's sensors (the README's Status): at a push's first
-    measurement only the ankle's ``f_x`` has moved (upright at rest ``f_z``
-    sees the accelerations only through the velocities, squared, and the
-    angles have not moved), one number for the push's size and place, and a
-    forward push at the head moves it as a backward one low on the torso does,
-    which asks for an ankle torque of the other sign. An estimator can only
-    hedge that first step's torque.
+    not yet seen the push would say. With ``delay = 1`` it is the estimator's
+    yardstick (the README's Status): at a push's first measurement only the
+    ankle's ``f_x`` has moved (upright at rest ``f_z`` sees the accelerations
+    only through the velocities, squared, and the angles have not moved), one
+    number for the push's size and place, and a forward push at the head
+    moves it as a backward one low on the torso does, which asks for an ankle
+    torque of the other sign. No estimator can give that first step's torque;
+    it can hedge it. A yardstick, not a bound: what this controller holds
+    after a zero first step also depends on how it meets the next step's
+    torque (the default estimator, whose estimates lag the push, holds more
+    forward; with ``TorqueQP(relinearise=True)`` it holds 64.5 N where the
+    true state from the first step holds 66.5).
 
     Args:
         robot, library: As for :class:`BalanceController`.

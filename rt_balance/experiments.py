@@ -125,7 +125,7 @@ class ExperimentConfig:
         bisection_tol: Resolution of the recoverable-push limit [N].
         limit_controllers: Controllers whose largest held push is searched
             (``library_late``: :class:`rt_balance.controllers.PushToldLate`, the
-            push told one step late, what any estimator of the sensors can reach).
+            push told one step late, the estimator's yardstick).
         compute_limits: Find bisection limits missing from the cache (they cost many
             trajectory optimisations); False (quick) uses the cached ones only and
             goes without the others.
@@ -992,7 +992,7 @@ def _limits(
     ``controllers``: the library controller's, LQR gain scheduling's, the
     optimal controller's and :class:`rt_balance.controllers.PushToldLate`'s
     classes (``library_late``: the true state with the push told one step
-    late, the bound on what an estimator of the sensors can hold). The optimal
+    late, the estimator's yardstick). The optimal
     controller (``optimal_truth``: the optimal trajectory for the true push
     from the true state, followed with its gains) keeps the library's
     execution margins, so that it stands for the best the library could be on
@@ -1255,8 +1255,8 @@ def _comparison(results: dict[str, Any]) -> list[dict[str, Any]]:
         "sole height, any CoP excursion past an edge is a fall). The gap between the true "
         "state and the estimator is the price of estimation"
         + (
-            f"; told the push one step late the true state holds {fwd['library_late']:.1f} N, "
-            "the most an estimator that must find where the push lands can hold (the section "
+            f"; told the push one step late the true state holds {fwd['library_late']:.1f} N "
+            "(no estimator can know where a push lands at its first measurement: the section "
             "on the largest push held)."
             if "library_late" in fwd
             else "."
@@ -1422,13 +1422,15 @@ def _limits_markdown(results: dict[str, Any]) -> list[str]:
             "",
             "Told the push one step late, the library controller on the true state holds "
             f"{fwd['library_late']:.1f} N forward and {bwd['library_late']:.1f} N backward; "
-            f"with the estimator it holds {shares[0]} and {shares[1]} of that. That row bounds "
-            "every estimator of these sensors: at a push's first measurement only the ankle's "
-            "f_x has moved (upright at rest f_z sees the accelerations only through the "
-            "velocities, squared, and the angles have not moved), one number for the push's "
-            "size and place, and a forward push at the head moves it as a backward one low on "
-            "the torso does, which asks for an ankle torque of the other sign. The first "
-            "step's torque can only hedge; what an estimator loses beyond that row is its own.",
+            f"with the estimator it holds {shares[0]} and {shares[1]} of that. That row is "
+            "the estimator's yardstick: at a push's first measurement only the ankle's f_x has "
+            "moved (upright at rest f_z sees the accelerations only through the velocities, "
+            "squared, and the angles have not moved), one number for the push's size and "
+            "place, and a forward push at the head moves it as a backward one low on the torso "
+            "does, which asks for an ankle torque of the other sign. No estimator can give the "
+            "first step's torque, only hedge it. The row is not a strict bound: what the "
+            "controller holds after a zero first step also depends on how it meets the next "
+            "step's torque (see the README).",
         ]
     return lines
 
