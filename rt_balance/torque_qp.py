@@ -749,6 +749,9 @@ def _project(
             lam = np.linalg.solve(gram[keep], (Gs @ u_des - hs[keep])[..., None])
             candidates.append(u_des - (Gs.transpose(0, 2, 1) @ lam)[..., 0])
     cand = np.concatenate(candidates)
+    # A nearly singular subset's candidate may overflow: not finite, so not feasible.
+    finite = np.all(np.isfinite(cand), axis=1)
+    cand = cand[finite]
     feasible = np.all(cand @ G.T <= h + scale, axis=1)
     if feasible.any():
         dist = np.where(feasible, np.sum((cand - u_des) ** 2, axis=1), np.inf)
