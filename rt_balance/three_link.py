@@ -346,7 +346,7 @@ def _held(
     from functools import partial
 
     from rt_balance.controllers import BalanceController
-    from rt_balance.experiments import held_push_searches
+    from rt_balance.experiments import _finite, held_push_searches
 
     held: dict[str, Any] = {
         "r": robot.head,
@@ -371,7 +371,7 @@ def _held(
     }
     for name, (value, fell, runs) in held_push_searches(jobs).items():
         held[name] = value
-        held[f"{name}_falls_at"] = fell if math.isfinite(fell) else None
+        held[f"{name}_falls_at"] = _finite(fell)
         held[f"{name}_runs"] = runs
         held[f"{name}_fraction_of_bisection"] = value / bound if bound else None
         log.info("%s: %s holds %.1f N at the head (limit %s N)", robot.name, name, value, bound)
