@@ -14,14 +14,18 @@ standing at the end.
   49.7, -43.7 and 62 N at 0.353 m.
 * ``three_link`` (the three-link human, 3 s runs): 5, 10, 20, 30, -10 and
   -20 N at the head, 20 N at 0.4 m.
+* ``head`` (the paper's robot, 5 s runs): constant head pushes of 40, 42, 45,
+  48, 50, 52, 55, 58, 60 and 62 N, and of -20, -25, -30, -32 and -34 N.
 
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
 [--switch-band 0] (the library controller's ``switch_band`` [N]) [--update-first]
 (the estimator's ``PushImmSettings(predict_first=False)``) [--fx-allowance N]
 (its ``fx_model_std``) [--library FILE] (a
 library file of the sets' robot instead of its default; the sets must share
-one robot); the README's
-three-link count is ``--sets three_link --seeds 0 12``. A default library not
+one robot) [--relinearise 1] [--end-sigmas 2] (the torque QP's options; 0 and
+0 linearise its end rows once); the README's
+three-link count is ``--sets three_link --seeds 0 12``, the ``head`` set's
+``--sets head --seeds 0 10``. A default library not
 in the cache is built first, in this process.
 """
 
@@ -40,6 +44,7 @@ from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.plant import PushProfile
 from rt_balance.push_imm import PushImm, PushImmSettings
 from rt_balance.robot import bundled_urdf
+from rt_balance.torque_qp import TorqueQP
 
 HEAD = "head"
 """Stands for the pushed link's end in a case's location."""
@@ -84,6 +89,14 @@ SETS: dict[str, tuple[str, float, list[tuple[str, float, float | str]]]] = {
             ("constant", 20.0, 0.4),
         ],
     ),
+    "head": (
+        "paper",
+        5.0,
+        [
+            ("constant", float(p), HEAD)
+            for p in (40, 42, 45, 48, 50, 52, 55, 58, 60, 62, -20, -25, -30, -32, -34)
+        ],
+    ),
 }
 """Each set: the model, the runs' length [s] and its cases (kind, push [N], location [m])."""
 
@@ -111,17 +124,20 @@ def _profile(robot: rb.Robot, kind: str, p: float, where: float | str) -> PushPr
 
 
 def held(
-    job: tuple[str, tuple[str, float, float | str], int, float, bool, float | None, str | None],
+    job: tuple[
+        str, tuple[str, float, float | str], int, float, bool, float | None, str | None, dict
+    ],
 ) -> bool:
     """Whether one run of a set's case on one seed stands to the end."""
-    name, (kind, p, where), seed, band, update_first, fx, library_file = job
+    name, (kind, p, where), seed, band, update_first, fx, library_file, qp_options = job
     model, duration, _ = SETS[name]
     robot, library = _model(model, library_file)
     if kind == "sequence":
         duration = 6.5
     push = _profile(robot, kind, p, where)
     estimator = PushImm(robot, PushImmSettings(predict_first=not update_first, fx_model_std=fx))
-    controller = BalanceController(robot, library, switch_band=band, estimator=estimator)
+    qp = TorqueQP(robot, **qp_options)
+    controller = BalanceController(robot, library, switch_band=band, estimator=estimator, qp=qp)
     trace = simulate(robot, controller, push, duration, seed=seed)
     return trace.balanced
 
@@ -135,7 +151,12 @@ def main() -> None:
     parser.add_argument("--update-first", action="store_true")
     parser.add_argument("--fx-allowance", type=float, default=None, metavar="N")
     parser.add_argument("--library", metavar="FILE", help="a library file of the sets' robot")
+    parser.add_argument("--relinearise", type=int, choices=(0, 1), default=1)
+    parser.add_argument("--end-sigmas", type=float, default=2.0, metavar="K")
     args = parser.parse_args()
+    if not args.end_sigmas >= 0.0:
+        parser.error("--end-sigmas must be a non-negative number.")
+    qp_options = {"relinearise": bool(args.relinearise), "end_sigmas": args.end_sigmas}
     if not args.switch_band >= 0.0:
         parser.error("--switch-band must be a non-negative push [N].")
     if args.fx_allowance is not None and not args.fx_allowance >= 0.0:
@@ -148,7 +169,7 @@ def main() -> None:
     seeds, band = range(*args.seeds), args.switch_band
     sets = [(name, case) for name in names for case in SETS[name][2]]
     jobs = [
-        (name, case, seed, band, args.update_first, args.fx_allowance, args.library)
+        (name, case, seed, band, args.update_first, args.fx_allowance, args.library, qp_options)
         for name, case in sets
         for seed in seeds
     ]
@@ -160,6 +181,7 @@ def main() -> None:
     if args.fx_allowance is not None:
         print(f"f_x allowance {args.fx_allowance:g} N; ", end="")
     print(f"library {args.library or 'default'}; ", end="")
+    print(f"QP relinearise {bool(args.relinearise)}, end_sigmas {args.end_sigmas:g}; ", end="")
     print(f"{time.perf_counter() - t0:.0f} s with {args.workers} workers")
     print()
     runs: dict[tuple[str, tuple[str, float, float | str]], list[bool]] = {}

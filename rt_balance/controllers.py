@@ -257,7 +257,12 @@ class _Base:
                 # takes the smaller, the tighter for every foot row.
                 f_measured = z[nq:].copy()
                 f_measured[-1] -= max(force_bias, 0.0)
-        res: QpResult = self.qp.solve(u_des, x_hat, p_hat, r_hat, self.u_prev, f_measured)
+        covariance = None
+        if self.qp.end_sigmas > 0.0 and not self.use_truth and self.estimator is not None:
+            covariance = getattr(self.estimator, "covariance", None)
+        res: QpResult = self.qp.solve(
+            u_des, x_hat, p_hat, r_hat, self.u_prev, f_measured, covariance
+        )
         u = res.u
         self.last = StepInfo(
             self.k,
@@ -477,10 +482,11 @@ class PushToldLate(BalanceController):
     moves it as a backward one low on the torso does, which asks for an ankle
     torque of the other sign. No estimator can give that first step's torque;
     it can hedge it. A yardstick, not a bound: what this controller holds
-    after a zero first step also depends on how it meets the next step's
-    torque (the default estimator, whose estimates lag the push, holds more
-    forward; with ``TorqueQP(relinearise=True)`` it holds 64.5 N where the
-    true state from the first step holds 66.5).
+    after a zero first step also depends on how the torque QP meets the next
+    step's torque (seed 0, the report's scan: 64.5 N forward where the true
+    state from the first step holds 66.5; with the QP's end rows linearised
+    once, at the last torque, 57.0 N, below the default estimator's 60.5,
+    whose estimates lag the push and ask for less).
 
     Args:
         robot, library: As for :class:`BalanceController`.

@@ -569,10 +569,9 @@ class PushImm:
     @property
     def covariance(self) -> np.ndarray:
         """(ny, ny) the mixture's covariance ``sum_j mu_j (P_j + dy_j dy_j')`` of ``(x, p, r)``."""
-        dy = self._ys - self._mu @ self._ys
-        P = np.einsum("j,jab->ab", self._mu, self._Ps) + np.einsum("j,ja,jb->ab", self._mu, dy, dy)
-        keep = np.r_[: self.nx, self.nx + 1 : self.nm]
-        return P[np.ix_(keep, keep)]
+        P = np.empty((self.nm - 1, self.nm - 1))
+        _mixture_covariance_kernel(self._mu, self._ys, self._Ps, self.nx, P)
+        return P
 
     @property
     def force_bias(self) -> tuple[float, float]:
@@ -1201,3 +1200,33 @@ def _combine_kernel(
             y[k] = mean
             var[k] = acc
     return skipped
+
+
+@numba.njit(cache=True)
+def _mixture_covariance_kernel(
+    mu: np.ndarray, ys: np.ndarray, Ps: np.ndarray, skip: int, P: np.ndarray
+) -> None:
+    """``P = sum_j mu_j (P_j + dy_j dy_j')``, ``dy_j = y_j - sum_i mu_i y_i``, without ``skip``.
+
+    From ``mu`` (n,), ``ys`` (n, nm) and ``Ps`` (n, nm, nm), into ``P`` (nm - 1,
+    nm - 1): the covariance of the mixture, component ``skip`` (the offset of
+    ``f_z``) left out, as :func:`_combine_kernel`'s variances.
+    """
+    n, nm = ys.shape
+    mean = np.zeros(nm)
+    for a in range(nm):
+        for j in range(n):
+            mean[a] += mu[j] * ys[j, a]
+    for a in range(nm):
+        if a == skip:
+            continue
+        ka = a if a < skip else a - 1
+        for b in range(a, nm):
+            if b == skip:
+                continue
+            kb = b if b < skip else b - 1
+            acc = 0.0
+            for j in range(n):
+                acc += mu[j] * (Ps[j, a, b] + (ys[j, a] - mean[a]) * (ys[j, b] - mean[b]))
+            P[ka, kb] = acc
+            P[kb, ka] = acc

@@ -26,13 +26,19 @@ far. At the library's first torque under the 62.5 N head push, the end
 state's centre of pressure against the 1 kHz plant's: 0.003 mm off (Euler
 1.09 mm) from standing, 0.05 mm (Euler 4.0 mm) from ``(0.02, -0.3)`` rad
 moving at ``(0.4, -2.0)`` rad/s, 1.1 mm (Euler 33 mm) from ``(0.05, -0.8)``
-rad at ``(0.2, -3.0)`` rad/s. The QP is proxsuite's
+rad at ``(0.2, -3.0)`` rad/s. When the answer moves the torque far from
+``u_prev`` the end rows are linearised again at it and the QP solved once
+more (``relinearise``), and given the estimate's covariance they keep
+``end_sigmas`` standard deviations of its error (:func:`_end_spread_kernel`).
+The QP is proxsuite's
 dense solver, warm-started from the previous step; the box sits in the ``C``
 rows (proxsuite's box mode breaks warm starts). proxsuite's warm start has one
 more trap: when a limit loosens, the previous point and its multipliers pass
 its stopping test at iteration 0 although the limit is no longer tight, so
 every warm answer is checked for complementarity and, if stale, solved again
-from the previous point with zero duals. Most solves need no proxsuite at
+from the previous point with zero duals; a warm start proxsuite does not
+solve (it has called a feasible QP primal infeasible) is solved again from
+cold. Most solves need no proxsuite at
 all: u_des already inside every limit is its own answer, and a minimiser with
 a single active row (the toe or the heel: about nine in ten of the steps with
 an active limit in the benchmark's recoveries) is the projection onto that
@@ -65,7 +71,8 @@ as the box allows (``"infeasible"``).
 
 Cost (the step's budget is 0.5 ms p99): two Pinocchio calls (ABA derivatives,
 at the estimate and at the end of the step; the centre of mass's acceleration
-in closed form from them) and the glue around them. The glue, the rows, the checks and the closed
+in closed form from them), two more when the rows are linearised again, and
+the glue around them. The glue, the rows, the checks and the closed
 form run in numba kernels: for a handful of torques each NumPy operation or
 list comprehension costs its Python overhead rather than its arithmetic, and a
 solve made dozens of them. The linearisation fills preallocated arrays
@@ -242,6 +249,10 @@ class _Linearisation:
             ``dv1/du = T M^-1`` and ``dq1/du = T^2/2 M^-1`` (the jerk's own
             slope left out: what :meth:`Robot.ankle_force_derivatives` at x1
             chained with those slopes gives). Only with ``end``.
+        jac0, jac_a0: (2, width), (nv, width) the Jacobians of the force and of
+            the accelerations at x in ``(q, v, u, p, r)``, ``width = nx + nu + 2``
+            (:func:`rt_balance.robot._com_force_kernel`'s), and jac1 (2, width)
+            the force's at x1. Only with ``end``.
 
     The force and its slopes are what :meth:`Robot.ankle_force_derivatives`
     gives (to about 1e-13 of each row's largest entry), from Pinocchio's ABA
@@ -269,6 +280,8 @@ class _Linearisation:
         self.f0, self.du0 = np.empty(2), np.empty((2, nu))
         self.a0, self.minv0 = np.empty(nq), np.empty((nq, nu))
         self.f1, self.du1 = np.empty(2), np.empty((2, nu))
+        self.jac0, self.jac_a0 = np.empty((2, width)), np.empty((nq, width))
+        self.jac1 = self._jac  # the end kernel's scratch: the force's Jacobian at x1
 
     def at(self, x: np.ndarray, u_prev: np.ndarray, p: float, r: float, end: bool) -> None:
         """Fill the attributes at ``(x, u_prev, p, r)`` (the ``_1`` ones only with ``end``).
@@ -299,6 +312,8 @@ class _Linearisation:
             raise ValueError("the state at the end of the step is not finite.")
         if not end:
             return
+        self.jac0[:] = self._jac
+        self.jac_a0[:] = self._jac_a
         a_q, a_v, minv = pin.computeABADerivatives(model, data, q, v, tau)
         _end_kernel(
             q, v, ddq, a_q, a_v, minv, w, self._segments, p, self._weight, self.minv0, self._T,
@@ -312,6 +327,20 @@ def _finite(v: object, n: int) -> np.ndarray | None:
     if a.shape != (n,):
         return None
     return a if math.isfinite(sum(a.tolist())) else None
+
+
+def _square(M: object, n: int) -> np.ndarray | None:
+    """``M`` as an (n, n) float array (itself when it is one), or None for another shape.
+
+    Its values are checked where they are used (:func:`_end_spread_kernel`).
+    """
+    if isinstance(M, np.ndarray) and M.dtype == np.float64 and M.shape == (n, n):
+        return M
+    try:
+        a = np.array(M, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    return a if a.shape == (n, n) else None
 
 
 def joint_rows(
@@ -398,16 +427,32 @@ class TorqueQP:
         joint_margin: Distance [rad] the joint rows keep from each joint limit.
         relinearise: When the answer moved the torque more than
             :data:`RELINEARISE_MOVE` from ``u_prev``, linearise the end rows
-            again at it and solve once more (off by default). The end rows are
-            first order in ``u - u_prev``, and a recovery's first torque moves
-            by 100 N m: from standing under the 62.5 N head push the library's
-            first torque passes them, and the plant's foot tilts 0.14 mm past
-            the toe at the step's end. With the true state this lifts the
-            largest head push the library controller holds (seed 0, the
-            report's scan) from 62.0 to 66.5 N, 95 % of the bisection limit;
-            with the default estimator it holds fewer runs (129 against 135
-            of 150: head pushes of 40-62 and -20 to -34 N, seeds 0-9), whose
-            state errors the tighter rows no longer absorb (README, Status).
+            again at it and solve once more. The end rows are first order in
+            ``u - u_prev``, and a recovery's first torque moves by 100 N m:
+            from standing under the 62.5 N head push the library's first
+            torque passes the rows linearised at ``u_prev``, and the plant's
+            foot tilts 0.14 mm past the toe at the step's end. With the true
+            state this lifts the largest head push the library controller
+            holds (seed 0, the report's scan) from 62.0 to 66.5 N, 95 % of
+            the bisection limit, and told the push one step late from 57.0 to
+            64.5 N.
+        end_sigmas: Standard deviations of the estimate's error that the end
+            rows keep as a further margin when :meth:`solve` is given the
+            estimate's covariance (0: none): a chance constraint on the rows'
+            first-order error (:func:`_end_spread_kernel`). The rows pass
+            through the measured force, so the margin is small while a torque
+            is held (about 0.01 mm of centre of pressure) and grows where the
+            answer moves the torque far from ``u_prev``. Without it the
+            relinearised rows cost the default estimator runs: at 52 N at the
+            head (seed 0, 0.72 s) the hip torque jumped by 170 N m, the rows at
+            the estimate put the end centre of pressure exactly on the margin,
+            and the estimate's error (2 mrad of hip, within its standard
+            deviation) put the plant's 1.3 mm past it; the two standard
+            deviations were 1.4 mm there (``f_z`` was 26 N). Head pushes of
+            40-62 and -20 to -34 N, seeds 0-9: 134 of 150 runs held with the
+            rows linearised once, 130 relinearised, 133 with both options;
+            the three-link human's held runs 74, 78 and 79 of 84
+            (``benchmarks/held_runs.py``, README).
 
     Attributes:
         fallbacks: Number of solves that fell back to the exact projection.
@@ -415,6 +460,7 @@ class TorqueQP:
         closed_forms: Solves answered by the one-active-row closed form.
         stale_warm_starts: Warm starts proxsuite accepted on a stale point (a
             loosened limit kept its multiplier), solved again from zero duals.
+        failed_warm_starts: Warm starts proxsuite did not solve, solved again from cold.
     """
 
     def __init__(
@@ -428,8 +474,11 @@ class TorqueQP:
         one_row: bool = True,
         brake: float | None = 30.0,
         joint_margin: float = 0.01,
-        relinearise: bool = False,
+        relinearise: bool = True,
+        end_sigmas: float = 2.0,
     ) -> None:
+        if not (math.isfinite(end_sigmas) and end_sigmas >= 0.0):
+            raise ValueError(f"end_sigmas must be a non-negative number, not {end_sigmas}.")
         if not 0.0 <= cop_margin < 0.5 * min(robot.foot.toe, -robot.foot.heel):
             raise ValueError(f"cop_margin {cop_margin} m must lie in [0, a half of the sole).")
         if brake is not None and not (math.isfinite(brake) and brake > 0.0):
@@ -444,6 +493,7 @@ class TorqueQP:
         self.end_rows = bool(end_rows)
         self.one_row = bool(one_row)
         self.relinearise = bool(relinearise)
+        self.end_sigmas = float(end_sigmas)
         nu = robot.nu
         self.names = limit_names(robot)
         self._n_rows = 6 + 2 * robot.nq
@@ -454,6 +504,9 @@ class TorqueQP:
         self._lin = _Linearisation(robot)
         self._named: dict[int, tuple[str, ...]] = {}  # active limits as bits -> their names
         self._no_force = np.zeros(2)
+        self._slack = np.zeros(3)  # the end rows' further margin, :func:`_end_spread_kernel`
+        self._jac_anchor = np.empty((2, robot.nx + nu + 2))
+        self._ny = robot.nx + 2
         # The rows of the latest solve (read by _finish, copied by _proxsuite).
         self._A, self._b = np.empty((self._n_rows, nu)), np.empty(self._n_rows)
         self._qp = proxsuite.proxqp.dense.QP(nu, 0, nu + self._n_rows)
@@ -495,6 +548,7 @@ class TorqueQP:
         self.solves = 0
         self.closed_forms = 0
         self.stale_warm_starts = 0
+        self.failed_warm_starts = 0
 
     def solve(
         self,
@@ -504,6 +558,7 @@ class TorqueQP:
         r_hat: float,
         u_prev: np.ndarray,
         f_measured: np.ndarray | None = None,
+        covariance: np.ndarray | None = None,
     ) -> QpResult:
         """The torque nearest ``u_des`` inside every limit at the estimate.
 
@@ -518,6 +573,9 @@ class TorqueQP:
                 through it (``f(u) = f_measured + df/du (u - u_prev)``): the force
                 sensor (0.01 N noise) knows the load on the foot better than the
                 state estimate does.
+            covariance: (nx + 2, nx + 2) the covariance of the estimate ``(x,
+                p, r)``, or None. With ``end_sigmas`` the end rows keep that
+                many of its standard deviations (ignored when not finite).
 
         Returns:
             The command; never raises on non-finite input, never returns a torque
@@ -546,7 +604,12 @@ class TorqueQP:
             measured = None if f_measured is None else _finite(f_measured, 2)
         except (ValueError, TypeError):
             return self._finish(self._nominal(des), "bad_input", True, None, None, t0)
-        u, status, fallback, rows = self._answer(des, bad, x_hat, measured, prev)
+        spread = None
+        if self.end_sigmas > 0.0 and self.end_rows and covariance is not None:
+            spread = _square(covariance, self._ny)
+            # The measured force is the one at u_prev: its slopes, kept for a relinearisation.
+            self._jac_anchor[:] = lin.jac0
+        u, status, fallback, rows = self._answer(des, bad, x_hat, measured, prev, spread)
         if self.relinearise and rows and not fallback and not bad:
             moved = max(abs(a - c) for a, c in zip(u.tolist(), prev.tolist(), strict=True))
             if moved > RELINEARISE_MOVE:
@@ -559,7 +622,9 @@ class TorqueQP:
                 except ValueError:
                     pass  # an end state that is not finite: the first answer stands
                 else:
-                    u, status, fallback, rows = self._answer(des, bad, x_hat, measured, u.copy())
+                    u, status, fallback, rows = self._answer(
+                        des, bad, x_hat, measured, u.copy(), spread
+                    )
         A, b = (self._A, self._b) if rows else (None, None)
         return self._finish(u, status, fallback, A, b, t0)
 
@@ -570,8 +635,11 @@ class TorqueQP:
         x_hat: np.ndarray,
         measured: np.ndarray | None,
         prev: np.ndarray,
+        spread: np.ndarray | None,
     ) -> tuple[np.ndarray, str, bool, bool]:
         """The rows at the linearisation in ``_lin`` (about ``prev``) and the answer.
+
+        ``spread``: (ny, ny) the estimate's covariance for the end rows' slack, or None.
 
         Returns:
             ``(u, status, fallback, rows)``: the command (an array of its own),
@@ -582,10 +650,18 @@ class TorqueQP:
         f1, du1 = (lin.f1, lin.du1) if self.end_rows else (lin.f0, lin.du0)
         A, b = self._A, self._b
         t = self.tightening
+        slack = self._slack
+        if spread is None:
+            slack[:] = 0.0
+        else:
+            _end_spread_kernel(
+                self._jac_anchor, lin.jac_a0, lin.jac1, self.robot.T, measured is not None,
+                self._foot, spread, self.end_sigmas, slack,
+            )  # fmt: skip
         where = _anchored_rows_kernel(
             lin.f0, lin.du0, f1, du1, self._no_force if measured is None else measured,
             measured is not None, prev, self._foot, x_hat, lin.a0, lin.minv0, self._stops,
-            A, b, des, self._u_max, t,
+            A, b, des, self._u_max, t, slack,
         )  # fmt: skip
         if where == _BAD_ROWS:
             return self._nominal(des), "bad_input", True, False
@@ -647,7 +723,12 @@ class TorqueQP:
                     self.stale_warm_starts += 1
                     qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
                     qp.solve(qp.results.x.copy(), None, np.zeros(self._upper.size))
-        else:
+            else:
+                # Warm-started, proxsuite has called a feasible QP primal infeasible
+                # (tests/test_torque_qp.py's moving target): solve it again from cold.
+                self.failed_warm_starts += 1
+                self._initialised = False
+        if not self._initialised:
             qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
             qp.init(self._H, g, None, None, self._C, self._lower, self._upper)
             self._initialised = True
@@ -914,6 +995,69 @@ def _end_kernel(
 
 
 @numba.njit(cache=True)
+def _end_spread_kernel(
+    jac0: np.ndarray,
+    jac_a0: np.ndarray,
+    jac1: np.ndarray,
+    T: float,
+    anchored: bool,
+    foot: np.ndarray,
+    P: np.ndarray,
+    sigmas: float,
+    slack: np.ndarray,
+) -> None:
+    """``slack`` (3,) [N m, N m, N]: ``sigmas`` standard deviations of each end foot row.
+
+    Zero when ``P`` or the spread is not finite (a broken covariance adds no margin).
+
+    The end rows' value at a torque, as a function of the estimate ``y = (q, v,
+    p, r)`` (ny,) with covariance ``P`` (ny, ny), has the slope ``w_i S`` with
+    ``w_i`` the row's weights on ``(f_x, f_z)`` (toe ``(-h, -(toe - m))``, heel
+    ``(h, heel + m)``, lift ``(0, -1)``, from ``foot`` of :func:`_foot_constants`)
+    and ``S = df(x1)/dy`` (2, ny) the end force's slope, chained through the
+    Taylor step to first order (``dq1 = dq + T dv + T^2/2 da``, ``dv1 = dv + T
+    da``, ``da`` from ``jac_a0`` at the torque the rows are linearised at)
+    from ``jac1`` at x1. With ``anchored`` the rows pass through the force
+    measured with ``u_prev`` applied, whose own error no longer enters, and
+    ``S`` loses its slope ``jac0`` (2, width) at ``u_prev``; what stays
+    includes ``d(df/du)/dy (u - u_prev)``, the state's error carried by a
+    large move of the torque. ``slack_i = sigmas sqrt(w_i S P S' w_i')``.
+    """
+    n = jac_a0.shape[0]
+    ny = P.shape[0]
+    S = np.zeros((2, ny))
+    for c in range(ny):
+        col = c if c < 2 * n else n + c  # p, r sit after the torques in the Jacobians
+        for row in range(2):
+            acc = jac1[row, col] if c >= 2 * n else 0.0
+            for m in range(n):
+                da = jac_a0[m, col]
+                dq1 = 0.5 * T * T * da
+                dv1 = T * da
+                if c == m:
+                    dq1 += 1.0
+                elif c == n + m:
+                    dq1 += T
+                    dv1 += 1.0
+                acc += jac1[row, m] * dq1 + jac1[row, n + m] * dv1
+            if anchored:
+                acc -= jac0[row, col]
+            S[row, c] = acc
+    h, toe, heel = foot[0], foot[1], foot[2]
+    weights = ((-h, -toe), (h, heel), (0.0, -1.0))
+    for i in range(3):
+        wx, wz = weights[i]
+        var = 0.0
+        for a in range(ny):
+            ga = wx * S[0, a] + wz * S[1, a]
+            for b in range(ny):
+                var += ga * P[a, b] * (wx * S[0, b] + wz * S[1, b])
+        slack[i] = sigmas * math.sqrt(var) if var > 0.0 else 0.0
+    if not math.isfinite(slack[0] + slack[1] + slack[2]):
+        slack[:] = 0.0
+
+
+@numba.njit(cache=True)
 def _foot_kernel(
     f: np.ndarray,
     du: np.ndarray,
@@ -991,12 +1135,14 @@ def _rows_kernel(
     u_des: np.ndarray,
     u_max: np.ndarray,
     t: float,
+    slack: np.ndarray,
 ) -> int:
     """Every row of the QP but the box, ``A`` (6 + 2 nq, nu), ``b`` (6 + 2 nq,), in name order.
 
     The foot rows of the force ``(f0, du0)`` at the estimate and ``(f1, du1)`` at
-    the step's end, then the joint rows (:func:`_joint_kernel`), or ``0 <= 1``
-    for each when the brake in ``stops`` is not positive (no joint rows).
+    the step's end (those tightened by ``slack`` (3,)), then the joint rows
+    (:func:`_joint_kernel`), or ``0 <= 1`` for each when the brake in ``stops``
+    is not positive (no joint rows).
 
     Returns:
         ``_BAD_ROWS`` if a row is not finite, ``_INSIDE`` if ``u_des`` (nu,) meets
@@ -1004,6 +1150,8 @@ def _rows_kernel(
     """
     _foot_kernel(f0, du0, u_prev, foot, A[:3], b[:3])
     _foot_kernel(f1, du1, u_prev, foot, A[3:6], b[3:6])
+    for i in range(3):
+        b[3 + i] -= slack[i]
     if stops[a.shape[0] * 2] > 0.0:
         _joint_kernel(x, u_prev, a, minv, stops, A[6:], b[6:])
     else:
@@ -1033,6 +1181,7 @@ def _anchored_rows_kernel(
     u_des: np.ndarray,
     u_max: np.ndarray,
     t: float,
+    slack: np.ndarray,
 ) -> int:
     """:func:`_rows_kernel`, with ``anchored`` the forces moved through the measured one.
 
@@ -1041,13 +1190,13 @@ def _anchored_rows_kernel(
     """
     if not anchored:
         return _rows_kernel(
-            f0, du0, f1, du1, u_prev, foot, x, a, minv, stops, A, b, u_des, u_max, t
+            f0, du0, f1, du1, u_prev, foot, x, a, minv, stops, A, b, u_des, u_max, t, slack
         )
     g1 = np.empty(2)
     for i in range(2):
         g1[i] = f1[i] + (measured[i] - f0[i])
     return _rows_kernel(
-        measured, du0, g1, du1, u_prev, foot, x, a, minv, stops, A, b, u_des, u_max, t
+        measured, du0, g1, du1, u_prev, foot, x, a, minv, stops, A, b, u_des, u_max, t, slack
     )
 
 

@@ -20,6 +20,7 @@ from rt_balance.estimator import Ekf
 from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.loop import quiet_gc, run
 from rt_balance.plant import PushProfile, SimulatedRobot, Truth
+from rt_balance.torque_qp import TorqueQP
 from rt_balance.trajopt.problem import F_Z_MIN
 
 ROBOT = rb.Robot.paper()
@@ -276,10 +277,10 @@ def test_push_told_late_refuses_a_bad_delay(small_library):
 
 
 def test_one_step_of_doubt_costs_a_push_the_true_state_holds(default_library):
-    """The estimator's yardstick: 60 N at the head, held with the true state from
-    the first step (the report's scan holds every push to 62.0 N, seed 0), falls
-    when the push is told one step late (every push to 57.0 N)."""
-    push = PushProfile.constant(60.0, HEAD)
+    """The estimator's yardstick: 65 N at the head, held with the true state from
+    the first step (the report's scan holds every push to 66.5 N, seed 0), falls
+    when the push is told one step late (every push to 64.5 N)."""
+    push = PushProfile.constant(65.0, HEAD)
     on_time = run(
         SimulatedRobot(ROBOT, push, seed=0),
         BalanceController(ROBOT, default_library, use_truth=True),
@@ -294,6 +295,26 @@ def test_one_step_of_doubt_costs_a_push_the_true_state_holds(default_library):
     )
     assert on_time.balanced, on_time.reason
     assert not late.balanced
+
+
+def test_the_end_rows_keep_two_sigmas_of_the_estimates_error(default_library):
+    """52 N at the head with the default estimator (seed 0): at 0.72 s the law's hip
+    torque jumps by 170 N m, and the end rows, linearised again at that answer,
+    put the end centre of pressure on the margin at the estimate; the estimate's
+    error puts the plant's past the toe unless the rows keep two standard
+    deviations of it (TorqueQP's end_sigmas, the default)."""
+    push = PushProfile.constant(52.0, HEAD)
+    runs = {
+        sigmas: run(
+            SimulatedRobot(ROBOT, push, seed=0),
+            BalanceController(ROBOT, default_library, qp=TorqueQP(ROBOT, end_sigmas=sigmas)),
+            500,
+            robot=ROBOT,
+        )
+        for sigmas in (0.0, 2.0)
+    }
+    assert runs[2.0].balanced, runs[2.0].reason
+    assert not runs[0.0].balanced and "foot tilted" in runs[0.0].reason
 
 
 class FakePlan:

@@ -188,14 +188,14 @@ def _check_case(qp, u_des, x, push, u_prev):
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(u_des=torques, x=states, push=pushes, u_prev=torques)
 def test_qp_output_meets_every_limit(u_des, x, push, u_prev):
-    qp = TorqueQP(ROBOT)
+    qp = TorqueQP(ROBOT, relinearise=False)  # the reference's end rows are linearised at u_prev
     _check_case(qp, u_des, x, push, np.clip(u_prev, -ROBOT.u_max, ROBOT.u_max))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(u_des=torques, x=states, push=pushes)
 def test_fallback_meets_every_limit_when_the_qp_fails(u_des, x, push):
-    qp = TorqueQP(ROBOT)
+    qp = TorqueQP(ROBOT, relinearise=False)
     qp._proxsuite = lambda u, A, b: (np.full(ROBOT.nu, np.nan), "non_finite")
     res = _check_case(qp, u_des, x, push, np.zeros(ROBOT.nu))
     inside = np.all(np.abs(u_des) <= ROBOT.u_max) and res.status == "solved"
@@ -206,12 +206,12 @@ def test_fallback_meets_every_limit_when_the_qp_fails(u_des, x, push):
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(u_des=torques, x=states, push=pushes)
 def test_fallback_when_proxsuite_stops_at_its_iteration_limit(u_des, x, push):
-    qp = TorqueQP(ROBOT, max_iter=1)
+    qp = TorqueQP(ROBOT, max_iter=1, relinearise=False)
     _check_case(qp, u_des, x, push, np.zeros(ROBOT.nu))
 
 
 def test_active_limits_are_named():
-    qp = TorqueQP(ROBOT)
+    qp = TorqueQP(ROBOT, relinearise=False)  # (linearised at the answer, toe_end binds first)
     x = np.zeros(ROBOT.nx)
     res = qp.solve(np.array([200.0, 0.0]), x, 0.0, ROBOT.head, np.zeros(2))
     assert res.status == "solved" and not res.fallback
@@ -332,7 +332,7 @@ def test_the_one_active_row_closed_form_gives_proxsuites_answer(u_des, x, push, 
 
 
 def test_a_single_active_row_skips_proxsuite():
-    qp = TorqueQP(ROBOT)
+    qp = TorqueQP(ROBOT, relinearise=False)  # one solve
     x = np.zeros(ROBOT.nx)
     res = qp.solve(np.array([200.0, 0.0]), x, 0.0, ROBOT.head, np.zeros(2))
     assert res.status == "solved" and not res.fallback and "toe" in res.active
@@ -376,20 +376,26 @@ def test_relinearised_end_rows_keep_the_plants_foot_flat_at_a_recoverys_first_to
         plant.apply(u)
         return ROBOT.cop(plant.truth.x, u, p, r)
 
-    once = TorqueQP(ROBOT).solve(u_des, x, p, r, u_prev)
-    twice = TorqueQP(ROBOT, relinearise=True).solve(u_des, x, p, r, u_prev)
+    once = TorqueQP(ROBOT, relinearise=False).solve(u_des, x, p, r, u_prev)
+    twice = TorqueQP(ROBOT).solve(u_des, x, p, r, u_prev)
     assert np.array_equal(once.u, u_des) and end_cop(once.u) > ROBOT.foot.toe
     assert "toe_end" in twice.active and not twice.fallback
     assert ROBOT.foot.toe - 0.002 < end_cop(twice.u) <= ROBOT.foot.toe
     check_limits(twice.u, x, p, r)
 
 
+@pytest.mark.parametrize("qp_fails", [False, True])
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(u_des=torques, x=states, push=pushes, u_prev=torques)
-def test_relinearised_output_meets_every_limit_at_the_estimate(u_des, x, push, u_prev):
+def test_relinearised_output_meets_every_limit_at_the_estimate(qp_fails, u_des, x, push, u_prev):
+    """The default QP (its end rows linearised again at the answer), also when
+    proxsuite fails at every call."""
     p, r = push
     u_prev = np.clip(u_prev, -ROBOT.u_max, ROBOT.u_max)
-    res = TorqueQP(ROBOT, relinearise=True).solve(u_des, x, p, r, u_prev)
+    qp = TorqueQP(ROBOT)
+    if qp_fails:
+        qp._proxsuite = lambda u, A, b: (np.full(ROBOT.nu, np.nan), "non_finite")
+    res = qp.solve(u_des, x, p, r, u_prev)
     assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= ROBOT.u_max)
     if feasible(x, p, r, 0.001):
         assert res.status != "infeasible"
@@ -441,3 +447,46 @@ def test_joint_rows_brake_a_hip_heading_for_its_flexion_limit(hip, speed):
     # Without the joint rows the same u_des is left alone and the hip cannot stop.
     free = TorqueQP(ROBOT, brake=None).solve(zero, x, 0.0, ROBOT.head, zero)
     assert np.allclose(free.u, zero) and not np.all(G @ free.u <= h + 1e-6)
+
+
+def test_end_sigmas_keep_that_many_standard_deviations_of_the_estimate():
+    """Given the estimate's covariance, the end rows keep end_sigmas standard deviations
+    of their value at the answer: the first-order spread over (x, p, r) of the toe row
+    at the step's end, passing through the force measured with u_prev applied, by
+    central differences of foot_rows_end. A recovery's torque, 100 N m from u_prev,
+    carries the state's error into that row (two standard deviations here: 0.08 N m,
+    3 mm of centre of pressure); without the covariance the answer sits on the row."""
+    x, u_prev = np.array([0.02, -0.3, 0.4, -2.0]), np.zeros(2)
+    p, r = 62.5, ROBOT.head - 0.02
+    u_des = np.array([46.5946, -103.5016])
+    f_measured = ROBOT.ankle_force(x, u_prev, p, r)
+    spread = np.random.default_rng(0).normal(size=(6, 6)) * np.array(
+        [1e-3, 2e-3, 5e-3, 7e-3, 1.5, 0.02]
+    )
+    P = spread.T @ spread / 6.0
+    res = TorqueQP(ROBOT, relinearise=True, end_sigmas=2.0).solve(
+        u_des, x, p, r, u_prev, f_measured, P
+    )
+    assert "toe_end" in res.active and not res.fallback
+
+    def toe_end(y, u=res.u):
+        xy, py, ry = y[:4], float(y[4]), float(y[5])
+        offset = f_measured - ROBOT.ankle_force(xy, u_prev, py, ry)
+        A, b = foot_rows_end(ROBOT, xy, u, py, ry, 0.001, offset)
+        return A[0] @ u - b[0]
+
+    y = np.concatenate((x, [p, r]))
+    step = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-4, 1e-6])
+    g = np.array(
+        [(toe_end(y + d) - toe_end(y - d)) / (2.0 * d[i]) for i, d in enumerate(np.diag(step))]
+    )
+    sigma = math.sqrt(g @ P @ g)
+    assert sigma > 0.02
+    assert toe_end(y) == pytest.approx(-2.0 * sigma, rel=0.05)
+    plain = TorqueQP(ROBOT, relinearise=True).solve(u_des, x, p, r, u_prev, f_measured)
+    assert abs(toe_end(y, plain.u)) < 0.1 * sigma
+    for covariance in (None, np.full((6, 6), math.nan)):
+        same = TorqueQP(ROBOT, relinearise=True, end_sigmas=2.0).solve(
+            u_des, x, p, r, u_prev, f_measured, covariance
+        )
+        assert np.array_equal(same.u, plain.u)
