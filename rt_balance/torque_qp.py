@@ -109,8 +109,15 @@ __all__ = ["QpResult", "TorqueQP", "foot_rows", "foot_rows_end", "joint_rows", "
 log = logging.getLogger(__name__)
 
 _INF = 1e20
-RELINEARISE_MOVE = 0.5
-"""How far [N m] an answer must move a torque from ``u_prev`` for ``relinearise``."""
+RELINEARISE_MOVE = 5.0
+"""How far [N m] an answer must move a torque from ``u_prev`` for ``relinearise``.
+
+The end rows' error is second order in the move: 0.28 N m of row (10.9 mm of
+centre of pressure, ``f_z`` 26 N) for the 170 N m hip jump of the 52 N head
+push, so about 2.5e-4 N m (0.01 mm there) for 5 N m. At 0.5 N m the
+three-link human's feedback relinearised 78 % of its steps under a 20 N head
+push (its torque QP 139-145 us median against 64-67), at 5 N m 4 %.
+"""
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _STATUS = {
     proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED: "solved",
@@ -450,7 +457,7 @@ class TorqueQP:
             deviation) put the plant's 1.3 mm past it; the two standard
             deviations were 1.4 mm there (``f_z`` was 26 N). Head pushes of
             40-62 and -20 to -34 N, seeds 0-9: 134 of 150 runs held with the
-            rows linearised once, 130 relinearised, 133 with both options;
+            rows linearised once, 130 relinearised, 132 with both options;
             the three-link human's held runs 74, 78 and 79 of 84
             (``benchmarks/held_runs.py``, README).
 
