@@ -1052,6 +1052,7 @@ def _end_spread_kernel(
             S[row, c] = acc
     h, toe, heel = foot[0], foot[1], foot[2]
     weights = ((-h, -toe), (h, heel), (0.0, -1.0))
+    total = 0.0
     for i in range(3):
         wx, wz = weights[i]
         var = 0.0
@@ -1059,8 +1060,9 @@ def _end_spread_kernel(
             ga = wx * S[0, a] + wz * S[1, a]
             for b in range(ny):
                 var += ga * P[a, b] * (wx * S[0, b] + wz * S[1, b])
+        total += var
         slack[i] = sigmas * math.sqrt(var) if var > 0.0 else 0.0
-    if not math.isfinite(slack[0] + slack[1] + slack[2]):
+    if not math.isfinite(total + slack[0] + slack[1] + slack[2]):
         slack[:] = 0.0
 
 
