@@ -162,6 +162,12 @@ torques = st.tuples(st.floats(-400, 400, **finite), st.floats(-400, 400, **finit
 pushes = st.tuples(st.floats(-80, 80, **finite), st.floats(0.0, ROBOT.head, **finite))
 
 
+def failing(qp):
+    """``qp`` with proxsuite made to fail at every call (a non-finite answer)."""
+    qp._proxsuite = lambda u, A, b: (np.full(ROBOT.nu, np.nan), "non_finite")
+    return qp
+
+
 def _check_case(qp, u_des, x, push, u_prev):
     p, r = push
     res = qp.solve(u_des, x, p, r, u_prev)
@@ -195,8 +201,7 @@ def test_qp_output_meets_every_limit(u_des, x, push, u_prev):
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(u_des=torques, x=states, push=pushes)
 def test_fallback_meets_every_limit_when_the_qp_fails(u_des, x, push):
-    qp = TorqueQP(ROBOT, relinearise=False)
-    qp._proxsuite = lambda u, A, b: (np.full(ROBOT.nu, np.nan), "non_finite")
+    qp = failing(TorqueQP(ROBOT, relinearise=False))
     res = _check_case(qp, u_des, x, push, np.zeros(ROBOT.nu))
     inside = np.all(np.abs(u_des) <= ROBOT.u_max) and res.status == "solved"
     assert res.fallback or inside
@@ -392,9 +397,7 @@ def test_relinearised_output_meets_every_limit_at_the_estimate(qp_fails, u_des, 
     proxsuite fails at every call."""
     p, r = push
     u_prev = np.clip(u_prev, -ROBOT.u_max, ROBOT.u_max)
-    qp = TorqueQP(ROBOT)
-    if qp_fails:
-        qp._proxsuite = lambda u, A, b: (np.full(ROBOT.nu, np.nan), "non_finite")
+    qp = failing(TorqueQP(ROBOT)) if qp_fails else TorqueQP(ROBOT)
     res = qp.solve(u_des, x, p, r, u_prev)
     assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= ROBOT.u_max)
     if feasible(x, p, r, 0.001):
