@@ -3,7 +3,8 @@
 The paper's EKF and the controllers' default, the IMM of EKFs over push
 locations (:class:`rt_balance.push_imm.PushImm`: four modes, the prediction
 the model's ``"auto"`` integrator picks, the Taylor step on the paper's robot;
-and with RK4), each with the robot's allocation-free paths it calls (the public
+and with the two that call the dynamics again, ``taylor_mid`` and RK4), each
+with the robot's allocation-free paths it calls (the public
 ``step_derivatives`` and the others are benchmarks/bench_robot.py's).
 
 Measurements come from a closed-loop run (the true robot under an LQR on the true
@@ -24,6 +25,7 @@ from rt_balance.push_imm import PushImm, PushImmSettings
 from rt_balance.robot import _bank_terms_kernel
 
 RK4 = PushImmSettings(integrator="rk4")
+MID = PushImmSettings(integrator="taylor_mid")
 
 
 def recorded_run(robot: rb.Robot, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -85,6 +87,10 @@ def main(runs: int = 20000) -> None:
             measure(replay(False, PushImm), runs // 4),
         ),
         (
+            "IMM step with the Taylor step to the snap (taylor_mid)",
+            measure(replay(False, lambda r: PushImm(r, MID)), runs // 4),
+        ),
+        (
             "IMM step with RK4 prediction",
             measure(replay(False, lambda r: PushImm(r, RK4)), runs // 4),
         ),
@@ -100,7 +106,7 @@ def main(runs: int = 20000) -> None:
             measure(bank.derivatives, runs // 4),
         )
     )
-    for integrator in ("taylor", "rk4"):
+    for integrator in ("taylor", "taylor_mid", "rk4"):
         rows.append(
             (
                 f"  of which robot._bank_predict from them ({integrator})",

@@ -36,15 +36,22 @@ the 15/45/25 N sequence all fall under the paper's filter; see the README):
   model's (``integrator="auto"``): the Taylor step (the jerk from the ABA
   derivatives the covariance needs anyway, no further ABA call; the bank's
   step about 30 % cheaper) where the stance's fastest mode is slow,
-  ``omega T <= 0.1`` (:meth:`Robot.fastest_mode`), RK4 (three more ABA calls;
-  within 3e-7 rad and 3e-5 rad/s of the plant along closed-loop recoveries)
-  elsewhere. On the paper's robot (``omega T`` = 0.066) the Taylor step errs
-  by up to 7e-4 rad/s a step along recoveries and the library controller
-  holds exactly the runs it holds with RK4 (134 of 160: 42, 55, 60 and -30 N
-  at the head, the 50 N pulse, the sequence, 45 and -35 N at 0.353 m; seeds
-  0-19). On the three-link human (0.21, its knee) it errs by up to 7e-3
-  rad/s, seven times ``S``'s velocity noise, and the library controller fell
-  at 5 N on 2 of 3 seeds (RK4: none).
+  ``omega T <= 0.1`` (:meth:`Robot.fastest_mode`), elsewhere the Taylor step
+  carried to the snap, which one more ABA call at its mid-step gives
+  (``"taylor_mid"``: within 6e-8 rad and 5e-5 rad/s of the plant along the
+  three-link human's recoveries; RK4, with three more calls, 3e-7 rad and
+  3e-5 rad/s). On the paper's robot (``omega T`` = 0.066) the Taylor step
+  errs by up to 7e-4 rad/s a step along recoveries and the library
+  controller holds exactly the runs it holds with RK4 (134 of 160: 42, 55, 60
+  and -30 N at the head, the 50 N pulse, the sequence, 45 and -35 N at 0.353
+  m; seeds 0-19). On the three-link human (0.21, its knee) it errs by up to
+  7e-3 rad/s, seven times ``S``'s velocity noise, and the library controller
+  fell at 5 N on 2 of 3 seeds (RK4: none). With the snap it holds what it
+  holds with RK4, the bank's step 35-40 us cheaper (150-160 us against
+  180-200 in a slow phase of this machine): its held set (benchmarks/
+  held_runs.py) 233 of 252 runs against 234 on seeds 0-35 (seeds 12-35 run
+  for run alike), and the same largest head pushes on seed 0 (35 N forward,
+  31 N backward).
 * ``S`` is sized to what the model may still miss (1e-4 rad, 1e-3 rad/s per
   step: a push between grid points, a plant that is not exactly the model),
   not the paper's ``0.01^2``. With the paper's ``S`` every angle random-walks
@@ -178,8 +185,8 @@ are over-confident: the ANEES of 50 runs from a push drawn from ``P0`` is
 tens of newtons off. Four modes cost less than two EKF steps
 (benchmarks/bench_estimator.py; about 50 us with the Taylor step): a third
 of it the bank's two Pinocchio calls (ABA's derivatives at the mixed and
-at the predicted modes, every mode at once; RK4 adds one per further
-stage), the rest this module's compiled algebra and the calls into it.
+at the predicted modes, every mode at once; the snap's mid-step adds one,
+RK4 one per further stage), the rest this module's compiled algebra and the calls into it.
 Measured in place, each NumPy call and attribute look-up between the kernels
 cost several times what it costs in a loop of its own, so the kernels take
 their fixed arguments from tuples made once (:meth:`_attach_bank`), the
@@ -232,8 +239,11 @@ __all__ = ["PushImm", "PushImmSettings"]
 _SLOW_ALLOWANCE, _STIFF_ALLOWANCE = 0.1, 0.3
 """The force rows' allowance [N] by default on a model whose fastest mode is slow, and fast."""
 
-_TAYLOR, _RK4 = INTEGRATORS.index("taylor"), INTEGRATORS.index("rk4")
+_TAYLOR, _MID, _RK4 = (INTEGRATORS.index(name) for name in ("taylor", "taylor_mid", "rk4"))
 """The integrators' indices the propagation kernel takes (constants when compiled)."""
+
+_STAGED = ("taylor_mid", "rk4")
+"""The integrators that call the dynamics again within the step (made before the propagation)."""
 
 logger = logging.getLogger(__name__)
 
@@ -247,16 +257,19 @@ class PushImmSettings:
             from its joint to its end (>= 1).
         integrator: The prediction of :meth:`Robot.predict_derivatives`:
             ``"rk4"`` (within 1e-7 rad of the continuous dynamics per step;
-            three ABA calls per mode beyond the derivatives), ``"taylor"``
-            (from the ABA derivatives alone; 2e-5 rad and 7e-3 rad/s on the
-            three-link human, too coarse there, see the module docstring),
-            ``"euler"`` (the optimiser's semi-implicit step of eq. (2), up to
-            9e-3 rad off) or ``"auto"``: the Taylor step where the stance's
-            fastest mode ``omega`` (:meth:`Robot.fastest_mode`) has
-            ``omega T <= taylor_below``, RK4 elsewhere.
+            three ABA calls per mode beyond the derivatives),
+            ``"taylor_mid"`` (the Taylor step to the snap: one ABA call per
+            mode beyond the derivatives; 6e-8 rad and 5e-5 rad/s on the
+            three-link human), ``"taylor"`` (from the ABA derivatives alone;
+            2e-5 rad and 7e-3 rad/s on the three-link human, too coarse
+            there, see the module docstring), ``"euler"`` (the optimiser's
+            semi-implicit step of eq. (2), up to 9e-3 rad off) or
+            ``"auto"``: the Taylor step where the stance's fastest mode
+            ``omega`` (:meth:`Robot.fastest_mode`) has ``omega T <=
+            taylor_below``, ``"taylor_mid"`` elsewhere.
         taylor_below: See ``integrator`` [-] (the paper's robot: ``omega T`` =
-            0.066, Taylor; the three-link human: 0.21, RK4); it also picks the
-            default ``force_model_std``.
+            0.066, Taylor; the three-link human: 0.21, to the snap); it also
+            picks the default ``force_model_std``.
         angle_std: Process noise per step on the angles [rad].
         velocity_std: Process noise per step on the velocities [rad/s].
         push_std: Process noise per step on the push [N] (random walk).
@@ -267,7 +280,7 @@ class PushImmSettings:
         force_model_std: Linearisation allowance added to the force rows [N], or
             None: the model's, 0.1 N where the integrator ``"auto"`` takes the
             Taylor step (``omega T <= taylor_below``: the paper's robot) and
-            0.3 N where it takes RK4 (the three-link human); see the module
+            0.3 N where it does not (the three-link human); see the module
             docstring.
         fx_model_std: The ``f_x`` row's own allowance [N], or None: the same as
             ``f_z``'s. Tried on the three-link human, whose ``f_x`` moves by
@@ -395,7 +408,7 @@ class PushImm:
             slow = robot.fastest_mode() * robot.T <= s.taylor_below
         self._integrator = s.integrator
         if s.integrator == "auto":
-            self._integrator = "taylor" if slow else "rk4"
+            self._integrator = "taylor" if slow else "taylor_mid"
         n = s.locations
         self.locations = np.array([self.r_max]) if n == 1 else np.linspace(0.0, self.r_max, n)
         nm = self.nm
@@ -641,7 +654,8 @@ class PushImm:
         """Screen, mix, predict, test for an onset, gate and update every mode; check them.
 
         Pinocchio is called once for the bank at the mixed modes (ABA's
-        derivatives, for the step; RK4 calls it again for its further stages)
+        derivatives, for the step; ``taylor_mid`` calls ABA again at the
+        mid-step, RK4 for its further stages)
         and once at the predicted ones (for the ankle force); around those
         calls the compiled kernels below split the modes into the robot's bank
         and do the algebra, on (modes, ny, ny) stacks. Writes the innovation
@@ -655,7 +669,7 @@ class PushImm:
         if not ok:
             robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
         # Prediction (eqs. 13, 15, 16): one step from ABA's derivatives at the
-        # mixed modes (RK4's further stages need Pinocchio between them, the
+        # mixed modes (the staged integrators call Pinocchio within it, the
         # others are compiled in the propagation), the anchor r = r_j (a scalar
         # update per mode), then eq. (14) at the result. Without
         # predict_first, the first step after a reset updates P0 itself, the
@@ -664,9 +678,11 @@ class PushImm:
         # in the bank.
         if not self._first:
             bank.derivatives()
-            if self._integrator == "rk4":
+            if self._integrator in _STAGED:
                 xs, p, r = self._ys[:, : self.nx], self._p, self._r
-                robot._bank_predict(bank, xs, u, p, r, "rk4", self._x_next, self._step_jac)
+                robot._bank_predict(
+                    bank, xs, u, p, r, self._integrator, self._x_next, self._step_jac
+                )
             if not _propagate_kernel(*self._propagate_args, u):
                 robot._check_many(self._ys[:, : self.nx], u, self._p, self._r)
         bank.derivatives()
@@ -843,14 +859,14 @@ def _propagate_kernel(
     ``x_next`` (n, nx) and ``jac`` (n, nx, nx + nu + 2) ``[fx | fu | fp |
     fr]``, which fill ``F`` (n, ny, ny) of eq. (13). Unless the
     ``integrator`` (its index in :data:`rt_balance.robot.INTEGRATORS`) is
-    RK4's, whose step is made before, they are first made here from the
+    one of :data:`_STAGED`, whose step is made before, they are first made here from the
     bank's ABA derivatives at the modes (``steps``: :attr:`PushImm._steps`,
     as :func:`rt_balance.robot._bank_step_kernel` takes them; the Taylor step
     or Euler's). The anchored modes' pushes and clamped locations go to
     ``p``, ``r`` (n,) and the modes into the robot's bank, as in
     :func:`_mix_kernel`.
     """
-    if integrator != _RK4:
+    if integrator != _MID and integrator != _RK4:
         ddq, a_q, a_v, minv, w, h, jac_a = steps
         xs = ys[:, : x_next.shape[1]]
         taylor = integrator == _TAYLOR

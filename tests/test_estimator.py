@@ -557,7 +557,7 @@ def test_push_imm_nees_inside_chi_square_bounds_over_50_runs(seed):
 
 
 @pytest.mark.parametrize("push", [42.0, -36.0])
-@pytest.mark.parametrize("integrator", ["taylor", "rk4"])
+@pytest.mark.parametrize("integrator", ["taylor", "taylor_mid", "rk4"])
 def test_push_imm_updating_p0_first_is_consistent_from_the_first_step(integrator, push):
     """``predict_first=False``: ``P0`` is the state at z(0), for a push acting from z(0) on.
 
@@ -647,7 +647,7 @@ def test_push_imm_keeps_a_finite_offset_through_its_re_initialisations():
     assert np.abs(np.array([e.p for e in ests])[t >= 2.3] - 30.0).mean() <= 3.0
 
 
-@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+@pytest.mark.parametrize("integrator", ["taylor_mid", "rk4", "euler"])
 def test_push_imm_with_the_other_integrators(integrator):
     """The bank runs with each integrator: a 42 N head push tracked within 2 N.
 
@@ -671,12 +671,12 @@ def test_auto_integrator_follows_the_stances_fastest_mode():
     """Robot.fastest_mode against the eigenvalues of finite-differenced accelerations.
 
     And "auto" takes the Taylor step on the paper's robot (omega T = 0.066)
-    and RK4 on the three-link human (0.21, its knee).
+    and carries it to the snap on the three-link human (0.21, its knee).
     """
     from rt_balance.push_imm import PushImm, PushImmSettings
 
     three = rb.Robot.from_urdf(bundled_urdf("three_link_human"))
-    for robot, want in ((ROBOT, "taylor"), (three, "rk4")):
+    for robot, want in ((ROBOT, "taylor"), (three, "taylor_mid")):
         eq, nq, h = robot.equilibrium(0.0), robot.nq, 1e-6
         A = np.zeros((robot.nx, robot.nx))
         A[:nq, nq:] = np.eye(nq)

@@ -344,10 +344,12 @@ def test_prediction_follows_the_continuous_dynamics(robot):
     Random states anywhere inside the joint, velocity and torque limits: RK4
     over one 10 ms step stays within 1e-5 (along a recovery, about 1e-7), a
     thousandth of the semi-implicit Euler step's error; the Taylor step's
-    angles within 2e-5 rad, a five-hundredth of Euler's, its velocities a tenth.
+    angles within 2e-5 rad, a five-hundredth of Euler's, its velocities a tenth;
+    with its snap from the mid-step (``taylor_mid``) the angles within 2e-6 rad
+    and the velocities a hundredth of Euler's.
     """
     rng = np.random.default_rng(11)
-    err_rk4, err_euler, err_taylor = [], [], []
+    err_rk4, err_euler, err_taylor, err_mid = [], [], [], []
     for x, u, p, r in random_points(robot, rng, 20, False):
         r = min(r, robot.head)
         fine = x.copy()
@@ -363,8 +365,10 @@ def test_prediction_follows_the_continuous_dynamics(robot):
         err_euler.append(np.abs(robot.step(x, u, p, r) - fine))
         t = robot.predict_derivatives(x, u, p, r, "taylor")
         err_taylor.append(np.abs(t.x_next - fine))
+        m = robot.predict_derivatives(x, u, p, r, "taylor_mid")
+        err_mid.append(np.abs(m.x_next - fine))
         s = robot.step_derivatives(x, u, p, r)
-        for pred in (d, t):
+        for pred in (d, t, m):
             for a, b in ((pred.fx, s.fx), (pred.fu, s.fu), (pred.fp, s.fp), (pred.fr, s.fr)):
                 np.testing.assert_array_equal(a, b)
     euler, taylor = np.array(err_euler).max(axis=0), np.array(err_taylor).max(axis=0)
@@ -374,6 +378,45 @@ def test_prediction_follows_the_continuous_dynamics(robot):
     assert taylor[:nq].max() < 2e-5  # measured 8.9e-6 rad (Euler 7.2e-3)
     assert taylor[:nq].max() < 2e-3 * euler[:nq].max()
     assert taylor[nq:].max() < 0.1 * euler[nq:].max()  # 3.5e-3 against 4.6e-2 rad/s
+    mid = np.array(err_mid).max(axis=0)
+    assert mid[:nq].max() < 2e-6
+    assert mid[nq:].max() < 1e-2 * euler[nq:].max()  # 1.5e-4 rad/s; RK4 4e-6
+
+
+def test_mid_step_snap_on_the_three_link_human():
+    """``taylor_mid`` against RK4 of the model's own ABA in 50 substeps, on the stiff knee.
+
+    The three-link human's fastest mode has ``omega T`` = 0.21 (the paper's
+    robot 0.066), where the Taylor step alone errs by up to 8e-2 rad/s from
+    these random states (0.6 of each joint's range, 0.3 of its velocity
+    limit, half its torque, pushes anywhere on the torso); the snap from the
+    mid-step brings it to a fifteenth (measured 2.1e-4 to 8.2e-6 rad, 8.3e-2 to
+    5.7e-3 rad/s; RK4 1.4e-5 and 4.0e-3).
+    """
+    robot = rb.Robot.from_urdf(bundled_urdf("three_link_human"))
+    nq, n, h = robot.nq, 50, robot.T / 50
+    rng = np.random.default_rng(0)
+    err = {"taylor": [], "taylor_mid": []}
+    for _ in range(40):
+        q = rng.uniform(0.6 * robot.q_lower, 0.6 * robot.q_upper)
+        v = rng.uniform(-0.3, 0.3, nq) * robot.v_max
+        u = rng.uniform(-0.5, 0.5, robot.nu) * robot.u_max
+        x, p, r = np.concatenate((q, v)), rng.uniform(-60, 60), rng.uniform(0, robot.head)
+
+        def rate(s, u=u, p=p, r=r):
+            return np.concatenate((s[nq:], robot.acceleration(s, u, p, r)))
+
+        fine = x.copy()
+        for _ in range(n):
+            k1 = rate(fine)
+            k2 = rate(fine + 0.5 * h * k1)
+            k3 = rate(fine + 0.5 * h * k2)
+            fine = fine + h / 6 * (k1 + 2 * k2 + 2 * k3 + rate(fine + h * k3))
+        for name, errs in err.items():
+            errs.append(np.abs(robot.predict_derivatives(x, u, p, r, name).x_next - fine))
+    taylor, mid = (np.array(e).max(axis=0) for e in err.values())
+    assert mid[:nq].max() < 0.1 * taylor[:nq].max()
+    assert mid[nq:].max() < 0.1 * taylor[nq:].max()
 
 
 def bank_split(robot, xs, u, p, r):
