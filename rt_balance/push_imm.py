@@ -475,6 +475,7 @@ class PushImm:
         self._x_next, self._step_jac = np.empty((n, nx)), np.empty((n, nx, width))
         self._force, self._force_jac = np.empty((n, 2)), np.empty((n, 2, width))
         self._c = np.empty(n)
+        self._cov = np.empty((self.ny, self.ny))  # the mixture's covariance, per step
         self._attach_bank()
         self.reset()
 
@@ -506,7 +507,7 @@ class PushImm:
         self._update_args += (self._curvature, c, self._gate1, self._onset, self._onset_var)
         self._update_args += (self.r_max, s.mode_floor, s.locate_significance, s.reinit_after)
         self._update_args += (self._limits, ys, Ps, self._rejected, self._q_good, self._mu)
-        self._update_args += (self._usable,)
+        self._update_args += (self._usable, self._cov)
 
     def __getstate__(self) -> dict:
         """The filter without its robot's bank (views into Pinocchio's data, which a copy loses)."""
@@ -581,10 +582,11 @@ class PushImm:
 
     @property
     def covariance(self) -> np.ndarray:
-        """(ny, ny) the mixture's covariance ``sum_j mu_j (P_j + dy_j dy_j')`` of ``(x, p, r)``."""
-        P = np.empty((self.nm - 1, self.nm - 1))
-        _mixture_covariance_kernel(self._mu, self._ys, self._Ps, self.nx, P)
-        return P
+        """(ny, ny) the mixture's covariance ``sum_j mu_j (P_j + dy_j dy_j')`` of ``(x, p, r)``.
+
+        A copy of the latest estimate's (:func:`_combine_kernel`).
+        """
+        return self._cov.copy()
 
     @property
     def force_bias(self) -> tuple[float, float]:
@@ -730,7 +732,7 @@ class PushImm:
         the offset of ``f_z`` goes to :attr:`force_bias`, ``(p, r)`` (``r``
         on the link) to ``_pr``.
         """
-        self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var)
+        self._bias = _combine_kernel(self._mu, self._ys, self._Ps, self.nx, y, var, self._cov)
         self._pr = _estimate_kernel(y, self.r_max, x)
 
 
@@ -1041,6 +1043,7 @@ def _update_all_kernel(
     q_good: np.ndarray,
     mu: np.ndarray,
     usable: np.ndarray,
+    cov: np.ndarray,
     z: np.ndarray,
     e_mix: np.ndarray,
     used: np.ndarray,
@@ -1076,7 +1079,8 @@ def _update_all_kernel(
     variances from above.
 
     Last, if status is 0, the mixture into ``x`` (nx,), ``y`` and ``var``
-    (ny,) (:func:`_combine_kernel`, :func:`_estimate_kernel`); otherwise
+    (ny,) and its covariance into ``cov`` (ny, ny) (:func:`_combine_kernel`,
+    :func:`_estimate_kernel`); otherwise
     they are left as they are.
 
     Returns:
@@ -1172,7 +1176,7 @@ def _update_all_kernel(
         for a in range(ny):
             if not (limits[0, a] <= ys[j, a] <= limits[1, a] and 0.0 < Ps[j, a, a] < limits[2, a]):
                 return _DIVERGED, nis, gated, best, first_gated, none, none
-    bias = _combine_kernel(mu, ys, Ps, nx, y, var)
+    bias = _combine_kernel(mu, ys, Ps, nx, y, var, cov)
     return 0, nis, gated, best, first_gated, bias, _estimate_kernel(y, r_max, x)
 
 
@@ -1190,53 +1194,39 @@ def _estimate_kernel(y: np.ndarray, r_max: float, x: np.ndarray) -> tuple[float,
 
 @numba.njit(cache=True)
 def _combine_kernel(
-    mu: np.ndarray, ys: np.ndarray, Ps: np.ndarray, skip: int, y: np.ndarray, var: np.ndarray
+    mu: np.ndarray,
+    ys: np.ndarray,
+    Ps: np.ndarray,
+    skip: int,
+    y: np.ndarray,
+    var: np.ndarray,
+    P: np.ndarray,
 ) -> tuple[float, float]:
-    """The mixture's mean ``sum_j mu_j y_j`` and variances, component ``skip`` apart.
+    """The mixture's mean ``sum_j mu_j y_j`` and covariance, component ``skip`` apart.
 
-    ``var = sum_j mu_j (diag P_j + (y_j - y)^2)`` from ``mu`` (n,), ``ys``
-    (n, nm) and ``Ps`` (n, nm, nm), into ``y`` and ``var`` (nm - 1,) without
-    component ``skip`` (the offset of ``f_z``), whose mean and standard
-    deviation are returned.
+    ``P = sum_j mu_j (P_j + dy_j dy_j')``, ``dy_j = y_j - y``, from ``mu``
+    (n,), ``ys`` (n, nm) and ``Ps`` (n, nm, nm), into ``y``, its diagonal
+    ``var`` (nm - 1,) and ``P`` (nm - 1, nm - 1), without component ``skip``
+    (the offset of ``f_z``), whose mean and standard deviation are returned.
     """
     n, nm = ys.shape
-    skipped = (0.0, 0.0)
+    mean = np.empty(nm)
     for a in range(nm):
-        mean = 0.0
-        for j in range(n):
-            mean += mu[j] * ys[j, a]
         acc = 0.0
         for j in range(n):
-            d = ys[j, a] - mean
-            acc += mu[j] * (Ps[j, a, a] + d * d)
-        if a == skip:
-            skipped = (mean, math.sqrt(acc))
-        else:
-            k = a if a < skip else a - 1
-            y[k] = mean
-            var[k] = acc
-    return skipped
-
-
-@numba.njit(cache=True)
-def _mixture_covariance_kernel(
-    mu: np.ndarray, ys: np.ndarray, Ps: np.ndarray, skip: int, P: np.ndarray
-) -> None:
-    """``P = sum_j mu_j (P_j + dy_j dy_j')``, ``dy_j = y_j - sum_i mu_i y_i``, without ``skip``.
-
-    From ``mu`` (n,), ``ys`` (n, nm) and ``Ps`` (n, nm, nm), into ``P`` (nm - 1,
-    nm - 1): the covariance of the mixture, component ``skip`` (the offset of
-    ``f_z``) left out, as :func:`_combine_kernel`'s variances.
-    """
-    n, nm = ys.shape
-    mean = np.zeros(nm)
-    for a in range(nm):
-        for j in range(n):
-            mean[a] += mu[j] * ys[j, a]
+            acc += mu[j] * ys[j, a]
+        mean[a] = acc
+    skipped = (0.0, 0.0)
     for a in range(nm):
         if a == skip:
+            acc = 0.0
+            for j in range(n):
+                d = ys[j, a] - mean[a]
+                acc += mu[j] * (Ps[j, a, a] + d * d)
+            skipped = (mean[a], math.sqrt(acc))
             continue
         ka = a if a < skip else a - 1
+        y[ka] = mean[a]
         for b in range(a, nm):
             if b == skip:
                 continue
@@ -1246,3 +1236,5 @@ def _mixture_covariance_kernel(
                 acc += mu[j] * (Ps[j, a, b] + (ys[j, a] - mean[a]) * (ys[j, b] - mean[b]))
             P[ka, kb] = acc
             P[kb, ka] = acc
+        var[ka] = P[ka, ka]
+    return skipped

@@ -815,12 +815,20 @@ def test_push_imm_copies_and_pickles_carry_on_as_the_original():
 
 
 def test_push_imm_covariance_is_the_mixtures():
-    """The bank's covariance: symmetric positive definite, its diagonal the estimate's."""
+    """The bank's covariance: ``sum_j mu_j (P_j + dy_j dy_j')`` over the modes, offset apart.
+
+    Symmetric positive definite, its diagonal the estimate's variances.
+    """
     from rt_balance.push_imm import PushImm
 
     imm = PushImm(ROBOT)
     simulate(piecewise(SCENARIOS["42N constant at the head"][0]), 0.8, seed=1, ekf=imm)
     P = imm.covariance
+    keep = [a for a in range(imm.nm) if a != imm.nx]  # the mode's (x, p, r): no f_z offset
+    mu, ys, Ps = imm.mode_probabilities, imm._ys[:, keep], imm._Ps[:, keep][:, :, keep]
+    dy = ys - mu @ ys
+    want = np.einsum("j,jab->ab", mu, Ps) + np.einsum("j,ja,jb->ab", mu, dy, dy)
+    np.testing.assert_allclose(P, want, rtol=1e-10, atol=1e-14)
     assert np.allclose(P, P.T, atol=1e-12)
     np.linalg.cholesky(P)
     assert np.allclose(np.diag(P), imm.estimate.P_diag, rtol=1e-12, atol=1e-15)
