@@ -160,7 +160,8 @@ class _Base:
             instead of estimating them with the EKF.
         estimator: An estimator with ``reset()`` and ``step(u_prev, z)`` (default:
             :class:`rt_balance.push_imm.PushImm`, the EKF of section V.B run as a
-            bank over push locations with an RK4 prediction; the paper's single
+            bank over push locations with the model's Taylor prediction
+            (:class:`rt_balance.push_imm.PushImmSettings`); the paper's single
             EKF, :class:`rt_balance.estimator.Ekf`, falls at the onset of the
             paper's pushes, see the README).
         qp: The torque QP (default: :class:`TorqueQP` of the robot).
@@ -258,7 +259,7 @@ class _Base:
                 f_measured = z[nq:].copy()
                 f_measured[-1] -= max(force_bias, 0.0)
         covariance = None
-        if self.qp.end_sigmas > 0.0 and not self.use_truth and self.estimator is not None:
+        if self.qp.end_sigmas > 0.0 and not self.use_truth:
             covariance = getattr(self.estimator, "covariance", None)
         res: QpResult = self.qp.solve(
             u_des, x_hat, p_hat, r_hat, self.u_prev, f_measured, covariance
