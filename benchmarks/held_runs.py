@@ -16,6 +16,10 @@ standing at the end.
   -20 N at the head, 20 N at 0.4 m.
 * ``head`` (the paper's robot, 5 s runs): constant head pushes of 40, 42, 45,
   48, 50, 52, 55, 58, 60 and 62 N, and of -20, -25, -30, -32 and -34 N.
+* ``late`` (the paper's robot, 4 s runs after 0.5 s of standing): constant
+  head pushes of 55, 60, 62, 64 and 66 N and of -30, -34, -36 and -38 N that
+  start at 0.5 s, the estimator settled (the README's Status: at t = 0 its
+  first update reads the push as lean).
 
 Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--workers 2]
 [--switch-band 0] (the library controller's ``switch_band`` [N]) [--update-first]
@@ -23,10 +27,10 @@ Run: python benchmarks/held_runs.py [--sets standard edge] [--seeds 0 20] [--wor
 (its ``fx_model_std``) [--library FILE] (a
 library file of the sets' robot instead of its default; the sets must share
 one robot) [--relinearise 1] [--end-sigmas 2] (the torque QP's options; 0 and
-0 linearise its end rows once); the README's
-three-link count is ``--sets three_link --seeds 0 12``, the ``head`` set's
-``--sets head --seeds 0 10``. A default library not
-in the cache is built first, in this process.
+0 linearise its end rows once); the README's three-link count is ``--sets
+three_link --seeds 0 12``, the ``head`` set's ``--sets head --seeds 0 10``,
+the ``late`` set's ``--sets late --seeds 0 10``. A default library not in the
+cache is built first, in this process.
 """
 
 from __future__ import annotations
@@ -97,8 +101,19 @@ SETS: dict[str, tuple[str, float, list[tuple[str, float, float | str]]]] = {
             for p in (40, 42, 45, 48, 50, 52, 55, 58, 60, 62, -20, -25, -30, -32, -34)
         ],
     ),
+    "late": (
+        "paper",
+        4.0,
+        [("late", float(p), HEAD) for p in (55, 60, 62, 64, 66, -30, -34, -36, -38)],
+    ),
 }
-"""Each set: the model, the runs' length [s] and its cases (kind, push [N], location [m])."""
+"""Each set: the model, the runs' length [s] and its cases (kind, push [N], location [m]).
+
+A ``late`` case's run is the set's length after its push starts at :data:`LATE_START`.
+"""
+
+LATE_START = 0.5
+"""When [s] a ``late`` case's push starts."""
 
 _MODELS: dict[str, tuple[rb.Robot, TrajectoryLibrary]] = {}
 """Each worker's robots and libraries, loaded once (before the pool: its workers inherit them)."""
@@ -120,6 +135,8 @@ def _profile(robot: rb.Robot, kind: str, p: float, where: float | str) -> PushPr
         return PushProfile.pulse(p, r, 0.5)
     if kind == "sequence":
         return PushProfile.sequence((15.0, 45.0, 25.0), r)
+    if kind == "late":
+        return PushProfile.constant(p, r, start=LATE_START)
     return PushProfile.constant(p, r)
 
 
@@ -134,6 +151,8 @@ def held(
     robot, library = _model(model, library_file)
     if kind == "sequence":
         duration = 6.5
+    elif kind == "late":
+        duration += LATE_START
     push = _profile(robot, kind, p, where)
     estimator = PushImm(robot, PushImmSettings(predict_first=not update_first, fx_model_std=fx))
     qp = TorqueQP(robot, **qp_options)
