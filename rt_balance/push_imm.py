@@ -522,6 +522,9 @@ class PushImm:
         """A copied or unpickled filter takes its own robot's bank."""
         state.setdefault("_first", False)  # a state pickled before predict_first
         self.__dict__.update(state)
+        if "_cov" not in state:  # nor the mixture's covariance kept
+            self._cov = np.empty((self.ny, self.ny))
+            self._mixture(np.empty(self.nx), np.empty(self.ny), np.empty(self.ny))
         self._attach_bank()
 
     # ------------------------------------------------------------------ state

@@ -811,7 +811,13 @@ def test_push_imm_copies_and_pickles_carry_on_as_the_original():
             got = other.step(u, z)
             np.testing.assert_array_equal(got.y, want.y)
             np.testing.assert_array_equal(got.P_diag, want.P_diag)
+            np.testing.assert_array_equal(other.covariance, imm.covariance)
     assert all(other.resets == imm.resets for other in copies)
+    old = imm.__getstate__()  # a state pickled before the bank kept its mixture's covariance
+    del old["_cov"]
+    restored = PushImm.__new__(PushImm)
+    restored.__setstate__(old)
+    np.testing.assert_array_equal(restored.covariance, imm.covariance)
 
 
 def test_push_imm_covariance_is_the_mixtures():
