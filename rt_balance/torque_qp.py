@@ -614,9 +614,7 @@ class TorqueQP:
         spread = None
         if self.end_sigmas > 0.0 and self.end_rows and covariance is not None:
             spread = _square(covariance, self._ny)
-            # The measured force is the one at u_prev: its slopes, kept for a relinearisation.
-            self._jac_anchor[:] = lin.jac0
-        u, status, fallback, rows = self._answer(des, bad, x_hat, measured, prev, spread)
+        u, status, fallback, rows = self._answer(des, bad, x_hat, measured, prev, spread, lin.jac0)
         if self.relinearise and rows and not fallback and not bad:
             moved = max(abs(a - c) for a, c in zip(u.tolist(), prev.tolist(), strict=True))
             if moved > RELINEARISE_MOVE:
@@ -624,13 +622,15 @@ class TorqueQP:
                 # estimate are exactly affine in u: the same rows).
                 if measured is not None:
                     measured = measured + lin.du0 @ (u - prev)
+                # The measured force is the one at u_prev: its slopes, which lin.at overwrites.
+                self._jac_anchor[:] = lin.jac0
                 try:
                     lin.at(x_hat, u, p_hat, r_hat, True)
                 except ValueError:
                     pass  # an end state that is not finite: the first answer stands
                 else:
                     u, status, fallback, rows = self._answer(
-                        des, bad, x_hat, measured, u.copy(), spread
+                        des, bad, x_hat, measured, u.copy(), spread, self._jac_anchor
                     )
         A, b = (self._A, self._b) if rows else (None, None)
         return self._finish(u, status, fallback, A, b, t0)
@@ -643,10 +643,13 @@ class TorqueQP:
         measured: np.ndarray | None,
         prev: np.ndarray,
         spread: np.ndarray | None,
+        anchor: np.ndarray,
     ) -> tuple[np.ndarray, str, bool, bool]:
         """The rows at the linearisation in ``_lin`` (about ``prev``) and the answer.
 
-        ``spread``: (ny, ny) the estimate's covariance for the end rows' slack, or None.
+        ``spread``: (ny, ny) the estimate's covariance for the end rows' slack, or
+        None; ``anchor``: (2, nx + nu + 2) the force's Jacobian at ``u_prev``, whose
+        measured value the rows pass through (:func:`_end_spread_kernel`'s ``jac0``).
 
         Returns:
             ``(u, status, fallback, rows)``: the command (an array of its own),
@@ -662,7 +665,7 @@ class TorqueQP:
             slack[:] = 0.0
         else:
             _end_spread_kernel(
-                self._jac_anchor, lin.jac_a0, lin.jac1, self.robot.T, measured is not None,
+                anchor, lin.jac_a0, lin.jac1, self.robot.T, measured is not None,
                 self._foot, spread, self.end_sigmas, slack,
             )  # fmt: skip
         where = _anchored_rows_kernel(
