@@ -65,23 +65,26 @@ def main(runs: int = 20000) -> None:
     x = np.array([0.05, 0.3, 0.1, -0.2])
     u = np.array([5.0, -20.0])
     nx, width = robot.nx, robot.nx + robot.nu + 2
-    x_next, step_jac = np.empty(nx), np.empty((nx, width))
-    force, force_jac = np.empty(2), np.empty((2, width))
     modes = 4
     xs = np.tile(x, (modes, 1))
     ps, rs = np.full(modes, 42.0), np.linspace(0.0, robot.head, modes)
     xs_next, steps_jac = np.empty((modes, nx)), np.empty((modes, nx, width))
+
+    def bank_at(n: int):
+        """The robot's bank of n points (the EKF's has one, the IMM's a mode each) at xs."""
+        bank = robot._bank(n)
+        bank.u[:] = u
+        split = (robot._chain, robot.push_link, robot._r_limit, bank.q, bank.v, bank.tau, bank.w)
+        _bank_terms_kernel(xs[:n], bank.u, ps[:n], rs[:n], *split)
+        bank.derivatives()
+        return bank
+
+    pinocchio = "  of which ABA's derivatives on the bank of {} (one Pinocchio call, twice a step)"
+    bank = bank_at(modes)
     rows = [
         ("EKF step (predict + update)", measure(replay(False), runs)),
         ("EKF step, one component dropped", measure(replay(True), runs // 4)),
-        (
-            "  of which robot._step_fast (prediction)",
-            measure(lambda: robot._step_fast(x, u, 42.0, robot.head, x_next, step_jac), runs // 4),
-        ),
-        (
-            "  of which robot._force_fast (update)",
-            measure(lambda: robot._force_fast(x, u, 42.0, robot.head, force, force_jac), runs // 4),
-        ),
+        (pinocchio.format(1), measure(bank_at(1).derivatives, runs // 4)),
         (
             f"IMM step (4 modes, predict + update; {PushImm(robot).integrator}, the model's)",
             measure(replay(False, PushImm), runs // 4),
@@ -94,18 +97,8 @@ def main(runs: int = 20000) -> None:
             "IMM step with RK4 prediction",
             measure(replay(False, lambda r: PushImm(r, RK4)), runs // 4),
         ),
+        (pinocchio.format(modes), measure(bank.derivatives, runs // 4)),
     ]
-    bank = robot._bank(modes)  # the IMM's: its modes split into the robot's tree of copies
-    bank.u[:] = u
-    split = (robot._chain, robot.push_link, robot._r_limit, bank.q, bank.v, bank.tau, bank.w)
-    _bank_terms_kernel(xs, bank.u, ps, rs, *split)
-    bank.derivatives()
-    rows.append(
-        (
-            "  of which ABA's derivatives on the bank (one Pinocchio call, twice a step)",
-            measure(bank.derivatives, runs // 4),
-        )
-    )
     for integrator in ("taylor", "taylor_mid", "rk4"):
         rows.append(
             (
@@ -119,7 +112,7 @@ def main(runs: int = 20000) -> None:
             )
         )
     goal = "<= 50 us median"
-    imm_row = rows[4][0]
+    imm_row = rows[3][0]
     print(table(rows, "us", {"EKF step (predict + update)": goal, imm_row: goal}))
 
 

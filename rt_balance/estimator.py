@@ -65,7 +65,12 @@ from rt_balance.kalman import (
     onto_interval,
     predict_anchored_into,
 )
-from rt_balance.robot import Robot
+from rt_balance.robot import (
+    Robot,
+    _com_force_kernel,
+    _euler_step_kernel,
+    _torque_terms_kernel,
+)
 
 __all__ = ["Ekf", "EkfSettings", "Estimate", "chi2_quantile", "paper_noise"]
 
@@ -301,9 +306,9 @@ class Ekf:
         nq, nx = robot.nq, robot.nx
         self.nq, self.nx, self.ny, self.nz = nq, nx, nx + 2, nq + 2
         S_paper, T_paper = paper_noise(robot)
-        self.S = _covariance(S_paper if S is None else S, self.ny, "S")
-        self.T = _covariance(T_paper if T is None else T, self.nz, "T")
-        self._T_base = self.T.copy()
+        self._S = _covariance(S_paper if S is None else S, self.ny, "S")
+        self._T = _covariance(T_paper if T is None else T, self.nz, "T")
+        self._T_base = self._T.copy()
         self._T_base[nq:, nq:] += self.settings.force_model_std**2 * np.eye(2)
         self._gate_mode = _GATE_MODES[self.settings.gate]
         self.r_max = float(robot.lengths[robot.push_link])
@@ -327,17 +332,65 @@ class Ekf:
         self._gate_joint = np.array(
             [0.0] + [chi2_quantile(s.gate_probability, m) for m in range(1, self.nz + 1)]
         )
-        self._F = np.eye(self.ny)
-        self._H = np.zeros((self.nz, self.ny))
-        self._H[:nq, :nq] = np.eye(nq)
-        # The robot's outputs, written in place each step: the prediction's x+ and
-        # [fx | fu | fp | fr], the ankle force and [df/dx | df/du | df/dp | df/dr].
-        width = nx + robot.nu + 2
-        self._x_next, self._step_jac = np.empty(nx), np.empty((nx, width))
-        self._force, self._force_jac = np.empty(2), np.empty((2, width))
-        self.outliers = 0
-        self.resets = 0
+        # The filter's state, written in place (the kernels hold it): the
+        # estimate y(k|k) and P(k|k), the screen's verdict on this step's z, the
+        # gate's rejection counts, the latest good measurement, the bilinear
+        # term's d2f/dp dr (kept while p is 0).
+        self._y, self._P = np.empty(self.ny), np.empty((self.ny, self.ny))
+        self._usable = np.empty(self.nz, dtype=bool)
+        self._rejected = np.zeros(self.nz, dtype=int)
+        self._z_good = np.empty(self.nz)
+        self._c = np.empty(2)
+        self._screen = SensorScreen(self.nz, s.stuck_after)
+        self._attach_bank()
         self.reset()
+
+    def _attach_bank(self) -> None:
+        """The robot's bank of one point, and what the kernels pass to its compiled code.
+
+        Pinocchio is called through the bank's bound ABA derivatives (its
+        outputs are views the kernels read); the kernels put the estimate into
+        it (:func:`_point_kernel`), step it (``_euler_step_kernel``) and take
+        the ankle force there (``_com_force_kernel``). The kernels' arguments
+        but the step's own are kept as tuples (a 100 Hz loop pays for every
+        attribute looked up).
+        """
+        robot, s = self.robot, self.settings
+        b = self._bank = robot._bank(1)
+        terms = (robot._chain, robot.push_link, robot._r_limit, self.r_max, b.q, b.v, b.tau, b.w)
+        steps = (b.ddq, b.a_q, b.a_v, b.minv, b.w, robot.T, b.jac_a)
+        forces = (
+            robot._segments,
+            robot._weight,
+            b.q,
+            b.v,
+            b.ddq,
+            b.a_q,
+            b.a_v,
+            b.minv,
+            b.w,
+            b.jac_a,
+        )
+        self._terms = terms
+        self._screen_args = (self._screen.state, self._usable, terms, self._y)
+        self._predict_args = (steps, self._P, self._S, self._y, self.r_prior, self._r_var)
+        self._predict_args += (s.r_prior_push, terms)
+        self._update_args = (forces, self._y, self._P, self._T_base, self._c, self._usable)
+        self._update_args += (self._gate1,)
+        self._update_args += (self._gate_joint, self.r_max, self._limits, s.reinit_after)
+        self._update_args += (self._rejected, self._z_good)
+
+    def __getstate__(self) -> dict:
+        """The filter without its robot's bank (views into Pinocchio's data, which a copy loses)."""
+        state = self.__dict__.copy()
+        for name in ("_bank", "_terms", "_screen_args", "_predict_args", "_update_args"):
+            del state[name]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """A copied or unpickled filter takes its own robot's bank."""
+        self.__dict__.update(state)
+        self._attach_bank()
 
     # ------------------------------------------------------------------ state
 
@@ -368,18 +421,17 @@ class Ekf:
                 raise ValueError(
                     f"y0 puts the push at r = {y[-1]} m, off the link [0, {self.r_max}] m."
                 )
-        self._y = y
-        self._P = self.P0.copy() if P0 is None else _covariance(P0, self.ny, "P0")
+        self._P[:] = self.P0 if P0 is None else _covariance(P0, self.ny, "P0")
+        self._y[:] = y
         self.outliers = 0
         self.resets = 0
-        self._rejected = np.zeros(self.nz, dtype=int)
-        self._screen = SensorScreen(self.nz, self.settings.stuck_after)
+        self._dropped = 0
+        self._rejected[:] = 0
+        self._screen.reset()
         self._rejecting = False
-        self._z_good = np.full(self.nz, np.nan)
-        self._c = np.zeros(2)  # the bilinear term's d2f/dp dr, kept while p is 0
-        self._estimate = self._make_estimate(
-            0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0, 0, False
-        )
+        self._z_good[:] = np.nan
+        self._c[:] = 0.0
+        self._estimate = self._held(self._outputs(), False)
 
     @property
     def estimate(self) -> Estimate:
@@ -391,12 +443,25 @@ class Ekf:
         """(ny, ny) a copy of the covariance ``P(k|k)``."""
         return self._P.copy()
 
+    @property
+    def S(self) -> np.ndarray:
+        """(ny, ny) the process noise per step. It and :attr:`T` are fixed at construction."""
+        return self._S
+
+    @property
+    def T(self) -> np.ndarray:
+        """(nz, nz) the measurement noise, without the force rows' allowance."""
+        return self._T
+
     # ------------------------------------------------------------------- step
 
     def step(self, u_prev: np.ndarray, z: np.ndarray) -> Estimate:
         """One control step: predict with ``u(k-1)`` (eqs. 13, 15, 16), update with ``z(k)``.
 
-        The update is eqs. (14), (17)-(20).
+        The update is eqs. (14), (17)-(20). Pinocchio is called twice, in the
+        robot's bank of one: ABA's derivatives at ``y(k-1|k-1)`` for the
+        step, at ``y(k|k-1)`` for the ankle force; the compiled kernels around
+        those calls do the rest.
 
         Args:
             u_prev: (nu,) the torque ``u(k-1)`` [N m] applied since the last step
@@ -412,101 +477,79 @@ class Ekf:
 
         """
         u, z = step_arguments(u_prev, z, self.robot.nu, self.nz)
-        usable = self._usable(z)
-        reason = self._predict(u)
+        out = self._outputs()
+        reason = self._predict(u, z)
         if reason is None:
-            reason, result = self._update(u, z, usable)
-        if reason is not None:
-            self._reinitialise(u, z, usable, reason)
-            reason, result = self._update(u, z, usable, gate=False)
-            if reason is not None:
-                self._reinitialise(u, z, usable, reason)
-                result = (0.0, np.zeros(self.nz), np.zeros(self.nz, bool), 0)
-        nis, e, used, gated = result
-        self._estimate = self._make_estimate(
-            nis, e, used, self.nz - int(np.count_nonzero(usable)), gated, self._reinit_flag
-        )
+            reason, nis, gated = self._update(u, z, out)
+        if reason is None:
+            self._estimate = self._estimate_of(out, nis, gated, False)
+            return self._estimate
+        self._reinitialise(u, z, reason)
+        reason, nis, gated = self._update(u, z, out, retry=True)
+        if reason is None:
+            self._estimate = self._estimate_of(out, nis, gated, True)
+        else:
+            self._reinitialise(u, z, reason)
+            self._estimate = self._held(out, True)
         return self._estimate
 
-    def _usable(self, z: np.ndarray) -> np.ndarray:
-        """(nz,) components of ``z`` that are finite, below 1e6 and not stuck."""
-        self._reinit_flag = False
-        return self._screen(z)
+    def _predict(self, u: np.ndarray, z: np.ndarray) -> str | None:
+        """The screen of ``z``, then eqs. (13), (15), (16) and the pseudo-measurement on ``r``.
 
-    def _predict(self, u: np.ndarray) -> str | None:
-        """Eqs. (13), (15), (16) and the pseudo-measurement on ``r``; the failure reason or None.
-
-        In place on the estimate and its covariance (:func:`_predict_kernel`).
+        In place on the estimate and its covariance (:func:`_screen_kernel`,
+        :func:`_predict_kernel`), which leaves ``y(k|k-1)`` in the robot's
+        bank for the update. Returns the failure's reason, or None.
         """
-        nx, y = self.nx, self._y
-        p, r = float(y[nx]), float(y[nx + 1])  # numba takes Python floats faster
-        try:
-            self.robot._step_fast(y[:nx], u, p, r, self._x_next, self._step_jac)
-        except ValueError as err:
-            return f"prediction failed ({err})"
-        _predict_kernel(
-            self._x_next,
-            self._step_jac,
-            self._F,
-            self._P,
-            self.S,
-            y,
-            self.r_prior,
-            self._r_var,
-            self.settings.r_prior_push,
-        )
+        self._dropped, ok = _screen_point_kernel(*self._screen_args, z, u)
+        if not ok:
+            return self._failure("prediction failed", u)
+        self._bank.derivatives()
+        if not _predict_kernel(*self._predict_args, u):
+            return self._failure("measurement model failed", u)
         return None
 
     def _update(
-        self, u: np.ndarray, z: np.ndarray, usable: np.ndarray, gate: bool = True
-    ) -> tuple[str | None, tuple[float, np.ndarray, np.ndarray, int]]:
+        self, u: np.ndarray, z: np.ndarray, out: tuple, retry: bool = False
+    ) -> tuple[str | None, float, int]:
         """Eqs. (14), (17)-(20) with dropping, gating, the Joseph form and the checks.
 
         The algebra and the checks run in :func:`_update_kernel`, in place on the
-        estimate, its covariance and the rejection counts.
+        estimate, its covariance and the rejection counts, and into ``out``
+        (:meth:`_outputs`). ``retry``: after a re-initialisation, which puts
+        the estimate into the robot's bank first and does not gate.
+
+        Returns:
+            ``(reason, nis, gated)``: the failure's reason (None: none), the
+            NIS and the number of components gated.
         """
-        nx, y = self.nx, self._y
-        p_hat, r_hat = float(y[nx]), min(max(float(y[nx + 1]), 0.0), self.r_max)
-        try:
-            self.robot._force_fast(y[:nx], u, p_hat, r_hat, self._force, self._force_jac)
-        except ValueError as err:
-            return f"measurement model failed ({err})", (0.0, np.zeros(self.nz), usable, 0)
-        e, used = np.empty(self.nz), np.empty(self.nz, dtype=bool)
+        if retry and not _point_kernel(self._y, u, self._terms):
+            return self._failure("measurement model failed", u), 0.0, 0
+        self._bank.derivatives()
+        gate = _GATE_OFF if retry else self._gate_mode
         status, nis, gated, self._rejecting = _update_kernel(
-            y,
-            self._P,
-            self._H,
-            self._T_base,
-            self._c,
-            self._force,
-            self._force_jac,
-            z,
-            usable,
-            self._gate_mode if gate else _GATE_OFF,
-            self._gate1,
-            self._gate_joint,
-            self.r_max,
-            self._limits,
-            self.settings.reinit_after,
-            self._rejected,
-            self._rejecting,
-            self._z_good,
-            e,
-            used,
+            *self._update_args, z, gate, self._rejecting, *out
         )
-        result = (nis, e, used, gated)
         if status == _SINGULAR:
-            return "the innovation covariance is singular", result
+            return "the innovation covariance is singular", nis, gated
         if gated:
             self.outliers += gated
-            logger.debug("EKF gated %d measurement component(s), e = %s", gated, e)
+            logger.debug("EKF gated %d measurement component(s), e = %s", gated, out[2])
         if status == _REJECTED:
-            return "a measurement component was rejected on consecutive steps", result
+            return "a measurement component was rejected on consecutive steps", nis, gated
         if status == _DIVERGED:
-            return "the estimate or its covariance diverged", result
-        return None, result
+            return "the estimate or its covariance diverged", nis, gated
+        return None, nis, gated
 
-    def _reinitialise(self, u: np.ndarray, z: np.ndarray, usable: np.ndarray, reason: str) -> None:
+    def _failure(self, what: str, u: np.ndarray) -> str:
+        """``what`` failed at the estimate: the reason, with the robot's check of the point."""
+        nx, y = self.nx, self._y
+        try:
+            self.robot._check_state(y[:nx], u, float(y[nx]), min(max(y[nx + 1], 0.0), self.r_max))
+        except ValueError as err:
+            return f"{what} ({err})"
+        return what
+
+    def _reinitialise(self, u: np.ndarray, z: np.ndarray, reason: str) -> None:
         """Restart around the latest good measurement with covariance ``P0``.
 
         Angles from the latest good measured angles (else the estimate),
@@ -523,7 +566,7 @@ class Ekf:
         the push found is within two standard deviations of zero. Without a
         force the push is kept.
         """
-        nq, nx = self.nq, self.nx
+        nq, nx, usable = self.nq, self.nx, self._usable
         good = self._z_good.copy()
         good[usable] = z[usable]
         y_old = self._y
@@ -539,7 +582,7 @@ class Ekf:
         if rows.any():
             best = math.inf
             prior = 1.0 / self.settings.initial_std[2] ** 2
-            T_angles = self.T[:nq, :nq]
+            T_angles = self._T[:nq, :nq]
             T_forces = self._T_base[nq:, nq:][np.ix_(rows, rows)]
             for r in np.linspace(0.0, self.r_max, self.settings.reinit_grid):
                 a = self.robot.ankle_force_derivatives(y[:nx], u, 0.0, float(r))
@@ -554,34 +597,46 @@ class Ekf:
                 y[nx + 1] = self.r_prior  # no significant push: its location is unknown
         limit = self.settings.push_limit
         y[nx] = min(max(y[nx], -limit), limit)
-        self._y = y
-        self._P = self.P0.copy()
+        self._y[:] = y
+        self._P[:] = self.P0
         self._rejected[:] = 0
         self._rejecting = False
         self.resets += 1
-        self._reinit_flag = True
         logger.warning("EKF re-initialised: %s.", reason)
 
-    def _make_estimate(
-        self, nis: float, e: np.ndarray, used: np.ndarray, dropped: int, gated: int, reinit: bool
-    ) -> Estimate:
-        y = self._y.copy()
+    def _outputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Fresh arrays for a step's :class:`Estimate`: ``y``, its variances, ``e``, ``used``."""
+        ny, nz = self.ny, self.nz
+        return np.empty(ny), np.empty(ny), np.empty(nz), np.empty(nz, dtype=bool)
+
+    def _estimate_of(self, out: tuple, nis: float, gated: int, reinit: bool) -> Estimate:
+        """The :class:`Estimate` of the arrays ``out`` (:meth:`_outputs`, filled)."""
+        y, var, e, used = out
         nx = self.nx
         return Estimate(  # positional, in the order of the fields
             y[:nx],
             float(y[nx]),
             float(y[nx + 1]),
             y,
-            self._P.diagonal().copy(),
+            var,
             nis,
-            e if math.isfinite(sum(e.tolist())) else np.where(np.isfinite(e), e, 0.0),
+            e,
             used,
-            dropped,
+            self._dropped,
             gated,
             self.outliers,
             reinit,
             self.resets,
         )
+
+    def _held(self, out: tuple, reinit: bool) -> Estimate:
+        """The estimate as the filter holds it, without an update, into ``out``."""
+        y, var, e, used = out
+        y[:] = self._y
+        var[:] = self._P.diagonal()
+        e[:] = 0.0
+        used[:] = False
+        return self._estimate_of(out, 0.0, 0, reinit)
 
 
 class SensorScreen:
@@ -705,27 +760,66 @@ def _screen_kernel(
 
 
 @numba.njit(cache=True)
+def _point_kernel(y: np.ndarray, u: np.ndarray, terms: tuple) -> bool:
+    """The point of ``y = (x, p, r)`` (ny,), ``r`` onto the link, with ``u`` (nu,) into the bank.
+
+    ``terms``: the robot's chain, pushed link, location limit and link length
+    [m], then its bank of one's joint vectors and push terms
+    (:meth:`Ekf._attach_bank`), as ``_torque_terms_kernel`` takes them. False
+    when the point fails its checks (a non-finite value).
+    """
+    chain, link, r_limit, r_max, q, v, tau, w = terms
+    nx = y.shape[0] - 2
+    r = y[nx + 1]
+    if r < 0.0:
+        r = 0.0
+    elif r > r_max:
+        r = r_max
+    return _torque_terms_kernel(y[:nx], u, y[nx], r, chain, link, r_limit, q[0], v[0], tau[0], w[0])
+
+
+@numba.njit(cache=True)
+def _screen_point_kernel(
+    screen: tuple, usable: np.ndarray, terms: tuple, y: np.ndarray, z: np.ndarray, u: np.ndarray
+) -> tuple[int, bool]:
+    """:func:`_screen_kernel` of ``z`` (nz,) into ``usable`` (nz,), then :func:`_point_kernel`.
+
+    ``screen``: :attr:`SensorScreen.state`. Returns the number of components
+    dropped and whether the estimate ``y`` (ny,) passed its checks.
+    """
+    dropped = _screen_kernel(z, screen[0], screen[1], screen[2], screen[3], usable)
+    return dropped, _point_kernel(y, u, terms)
+
+
+@numba.njit(cache=True)
 def _predict_kernel(
-    x_next: np.ndarray,
-    jac: np.ndarray,
-    F: np.ndarray,
+    steps: tuple,
     P: np.ndarray,
     S: np.ndarray,
     y: np.ndarray,
     r_prior: float,
     r_var: float,
     r_prior_push: float,
-) -> None:
+    terms: tuple,
+    u: np.ndarray,
+) -> bool:
     """Eqs. (13), (15), (16) and the pseudo-measurement ``r = r_prior``, in place on y and P.
 
-    ``F`` (ny, ny) of eq. (13) takes the step's Jacobian ``jac`` (nx, nx + nu
-    + 2) ``[fx | fu | fp | fr]`` (its identity rows of p and r stay), ``y``
-    (ny,) the next state ``x_next`` (nx,), ``P`` (ny, ny) becomes ``F P F' +
-    S`` updated by the pseudo-measurement of variance ``r_var (1 + (p /
-    r_prior_push)^2)`` [m^2].
+    Eq. (2) from ABA's derivatives in the robot's bank of one (``steps``:
+    its accelerations and derivatives, the push terms, the time step [s] and
+    scratch, as ``_euler_step_kernel`` takes them) gives ``x+`` (nx,) and its
+    Jacobian ``[fx | fu | fp | fr]`` (nx, nx + nu + 2), which fills ``F``
+    (ny, ny) of eq. (13) (identity rows for p and r); ``y`` (ny,) takes
+    ``x+``, ``P`` (ny, ny) becomes ``F P F' + S``
+    updated by the pseudo-measurement of variance ``r_var (1 + (p /
+    r_prior_push)^2)`` [m^2]. Last, ``y(k|k-1)`` with the torque ``u`` (nu,)
+    into the bank (:func:`_point_kernel`, whose verdict it returns).
     """
-    nx = x_next.shape[0]
-    width = jac.shape[1]
+    ddq, a_q, a_v, minv, w, h, jac_a = steps
+    ny = y.shape[0]
+    nx, width = ny - 2, jac_a.shape[2]
+    x_next, jac, F = np.empty(nx), np.empty((nx, width)), np.eye(ny)
+    _euler_step_kernel(y[:nx], ddq[0], a_q[0], a_v[0], minv[0], w[0], h, jac_a[0], x_next, jac)
     for i in range(nx):
         for j in range(nx):
             F[i, j] = jac[i, j]
@@ -734,11 +828,70 @@ def _predict_kernel(
         y[i] = x_next[i]
     # The pseudo-measurement r = r_prior, weaker as the push grows.
     var = r_var * (1.0 + (y[nx] / r_prior_push) ** 2)
-    predict_anchored_into(F[:nx], P, S, y, r_prior, var, np.empty((nx, y.size)), np.empty(y.size))
+    predict_anchored_into(F[:nx], P, S, y, r_prior, var, np.empty((nx, ny)), np.empty(ny))
+    return _point_kernel(y, u, terms)
 
 
 @numba.njit(cache=True)
 def _update_kernel(
+    forces: tuple,
+    y: np.ndarray,
+    P: np.ndarray,
+    T_base: np.ndarray,
+    c: np.ndarray,
+    usable: np.ndarray,
+    gate1: float,
+    gate_joint: np.ndarray,
+    r_max: float,
+    limits: np.ndarray,
+    reinit_after: int,
+    rejected: np.ndarray,
+    z_good: np.ndarray,
+    z: np.ndarray,
+    gate_mode: int,
+    rejecting: bool,
+    y_out: np.ndarray,
+    var: np.ndarray,
+    e: np.ndarray,
+    used: np.ndarray,
+) -> tuple[int, float, int, bool]:
+    """The ankle force at ``y(k|k-1)``, then :func:`_measurement_update`; the estimate out.
+
+    The force ``f`` (2,) [N] and its Jacobian ``[df/dx | df/du | df/dp |
+    df/dr]`` (2, nx + nu + 2) from ABA's derivatives in the robot's bank of one, where
+    :func:`_point_kernel` put the estimate (``forces``: the robot's segments
+    and weight, the bank's joint vectors, outputs and scratch, as
+    ``_com_force_kernel`` takes them). After the update (whatever its
+    outcome) ``y`` goes to ``y_out`` and the diagonal of ``P`` to ``var``
+    (ny,), and a non-finite innovation in ``e`` to 0. The other arguments
+    and the result are :func:`_measurement_update`'s.
+    """
+    segments, weight, q, v, ddq, a_q, a_v, minv, w, jac_a = forces
+    ny, nz = y.shape[0], z.shape[0]
+    nx, nq = ny - 2, nz - 2
+    f, force_jac = np.empty(2), np.empty((2, jac_a.shape[2]))
+    H = np.zeros((nz, ny))
+    for i in range(nq):
+        H[i, i] = 1.0
+    _com_force_kernel(
+        q[0], v[0], ddq[0], segments, a_q[0], a_v[0], minv[0], w[0], y[nx], weight, jac_a[0],
+        f, force_jac,
+    )  # fmt: skip
+    result = _measurement_update(
+        y, P, H, T_base, c, f, force_jac, z, usable, gate_mode, gate1, gate_joint, r_max,
+        limits, reinit_after, rejected, rejecting, z_good, e, used,
+    )  # fmt: skip
+    for a in range(y.shape[0]):
+        y_out[a] = y[a]
+        var[a] = P[a, a]
+    for i in range(e.shape[0]):
+        if not math.isfinite(e[i]):
+            e[i] = 0.0
+    return result
+
+
+@numba.njit(cache=True)
+def _measurement_update(
     y: np.ndarray,
     P: np.ndarray,
     H: np.ndarray,

@@ -233,18 +233,15 @@ class Robot:
         self._base = self.model.jointPlacements[1].translation[::2].tolist()
         # The kernels' chain: the first joint's (x, z) [m], then every link's length [m].
         self._chain = np.concatenate((self._base, self.lengths)).astype(float)
-        # Scratch of the allocation-free paths (_step_fast, _force_fast, the
-        # torque QP's), and ABA's accelerations as a view into ``data`` (each
-        # call overwrites them in place). The banks have their own (_Bank).
-        n, width = self.nq, self.nx + self.nu + 2
-        self._scratch_q, self._scratch_v, self._scratch_tau = np.empty(n), np.empty(n), np.empty(n)
-        self._scratch_w = np.empty((n, n + 2))
-        self._scratch_jac_a = np.empty((n, width))
+        # ABA's accelerations as a view into ``data`` (each call overwrites them
+        # in place), for the torque QP's compiled code. The filters' banks have
+        # their own (_Bank).
         self._ddq = self.data.ddq
         self._banks: dict[int, _Bank] = {}
         self._r_limit = float(self.lengths[self.push_link]) + 1e-12
         # Each link's mass-weighted segment (x, z) [kg m] in its own frame: its mass
         # times its centre of mass, plus the mass of the links above it times its length.
+        n = self.nq
         masses = np.array([self.model.inertias[j + 1].mass for j in range(n)])
         self._segments = np.array([self.model.inertias[j + 1].lever[::2] for j in range(n)])
         self._segments *= masses[:, None]
@@ -523,73 +520,6 @@ class Robot:
             rates[i + 1, :nq] = s[nq:]
             rates[i + 1, nq:] = pin.aba(model, data, s[:nq], s[nq:], tau)
         _rk4_sum_kernel(x, rates, h, x_next)
-
-    def _step_fast(
-        self,
-        x: np.ndarray,
-        u: np.ndarray,
-        p: float,
-        r: float,
-        x_next: np.ndarray,
-        jac: np.ndarray,
-    ) -> None:
-        """:meth:`step_derivatives` into preallocated arrays, for a filter's prediction.
-
-        The same arithmetic, without the record or any allocation: eq. (2) into
-        ``x_next`` (nx,), its Jacobian ``[fx | fu | fp | fr]`` into ``jac``
-        (nx, nx + nu + 2). ``x`` (nx,) and ``u`` (nu,) must have their shapes.
-
-        Raises:
-            ValueError: As :meth:`step_derivatives`, for a non-finite value or a
-                push off the link.
-        """
-        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
-        if not _torque_terms_kernel(
-            x, u, p, r, self._chain, self.push_link, self._r_limit, q, v, tau, w
-        ):
-            self._check_state(x, u, p, r)
-        a_q, a_v, minv = pin.computeABADerivatives(self.model, self.data, q, v, tau)
-        _euler_step_kernel(
-            x, self._ddq, a_q, a_v, minv, w, self.T, self._scratch_jac_a, x_next, jac
-        )
-
-    def _force_fast(
-        self, x: np.ndarray, u: np.ndarray, p: float, r: float, f: np.ndarray, jac: np.ndarray
-    ) -> None:
-        """:meth:`ankle_force_derivatives` into preallocated arrays, for a filter's update.
-
-        Without the record or any allocation, and with the centre of mass's
-        acceleration and its derivatives in closed form (:func:`_com_force_kernel`)
-        instead of Pinocchio's centroidal derivatives (equal to about 1e-13 of
-        each row's largest entry): the force into ``f`` (2,) [N], its Jacobian ``[df/dx |
-        df/du | df/dp | df/dr]`` into ``jac`` (2, nx + nu + 2). ``x`` (nx,) and
-        ``u`` (nu,) must have their shapes.
-
-        Raises:
-            ValueError: As :meth:`ankle_force_derivatives`, for a non-finite
-                value or a push off the link.
-        """
-        q, v, tau, w = self._scratch_q, self._scratch_v, self._scratch_tau, self._scratch_w
-        if not _torque_terms_kernel(
-            x, u, p, r, self._chain, self.push_link, self._r_limit, q, v, tau, w
-        ):
-            self._check_state(x, u, p, r)
-        a_q, a_v, minv = pin.computeABADerivatives(self.model, self.data, q, v, tau)
-        _com_force_kernel(
-            q,
-            v,
-            self._ddq,
-            self._segments,
-            a_q,
-            a_v,
-            minv,
-            w,
-            p,
-            self._weight,
-            self._scratch_jac_a,
-            f,
-            jac,
-        )
 
     def _bank(self, n: int) -> _Bank:
         """The scratch of a bank of n filters (made at the first call for that n)."""
@@ -873,7 +803,7 @@ class Robot:
         states and torques, one Pinocchio call evaluates them all, and
         one compiled call does the rest (the push's terms, the chain rule
         through ``M^-1``, eq. 2, and the ankle force with the centre of mass's
-        kinematics in closed form, as the filters' :meth:`_force_fast`; it
+        kinematics in closed form, as the filters' ``_com_force_kernel``; it
         equals :meth:`ankle_force_derivatives`, which uses Pinocchio's
         centroidal derivatives, to about 1e-13), writing into the outputs. The
         Jacobians w.r.t. p and r are left out of the result.
@@ -1052,8 +982,9 @@ class _Bank:
     that point (equal to a call per point to about 1e-14). One call instead of
     n saves Pinocchio's per-call cost from Python (about 1-2 us each here).
     ``q``, ``v``, ``tau`` (n, nq) are the points' joint vectors (their flat
-    views ``flat`` are the tree's), ``w`` (n, nq, nq + 2) and ``jac_a`` (n, nv,
-    width) as the single-point scratch of :class:`Robot`, stacked, ``u`` (n,
+    views ``flat`` are the tree's), ``w`` (n, nq, nq + 2) the push's terms
+    (:func:`_torque_terms_kernel`) and ``jac_a`` (n, nv, width) the
+    accelerations' Jacobians (:func:`_accel_jacobian_kernel`), ``u`` (n,
     nu) the points' torques (a filter bank's one torque on every row), ``rates``
     (n, 4, nx) the RK4 stages' rates; ``ddq`` (n, nv) and ``a_q``, ``a_v``,
     ``minv`` (n, nv, nv) the tree's ABA outputs, point by point: views into its

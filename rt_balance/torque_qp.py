@@ -264,7 +264,7 @@ class _Linearisation:
     The force and its slopes are what :meth:`Robot.ankle_force_derivatives`
     gives (to about 1e-13 of each row's largest entry), from Pinocchio's ABA
     derivatives and the centre of mass's acceleration in closed form, as the
-    filters' (:meth:`Robot._force_fast`, :func:`rt_balance.robot._com_force_kernel`).
+    filters' (:func:`rt_balance.robot._com_force_kernel`).
 
     Args:
         robot: The model.

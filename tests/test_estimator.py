@@ -441,7 +441,7 @@ def test_garbage_measurements_never_escape():
 
 
 def test_step_time_guard(yardstick):
-    """Guard only: 6 reference workloads (tests/conftest.py), 3x the 2.1 measured.
+    """Guard only: 4.5 reference workloads (tests/conftest.py), 3x the 1.4 measured.
 
     The figure in seconds is benchmarks/bench_estimator.py's.
     """
@@ -457,7 +457,7 @@ def test_step_time_guard(yardstick):
         yardstick.tick()
     assert est.resets == 0 and est.used.all()
     ratio = np.median(times) / yardstick.unit
-    assert ratio < 6.0, f"{ratio:.1f} reference workloads"
+    assert ratio < 4.5, f"{ratio:.1f} reference workloads"
 
 
 # ------------------------------------------- the multiple-model estimator
@@ -778,11 +778,12 @@ def test_push_imm_tracks_the_paper_scenarios_within_the_briefs_bounds(name, seed
     assert ests[-1].resets == 0
 
 
-def test_push_imm_copies_and_pickles_carry_on_as_the_original():
-    """A deep copy or an unpickled bank takes its own robot's bank and steps as the original.
+@pytest.mark.parametrize("kind", ["imm", "ekf"])
+def test_filter_copies_and_pickles_carry_on_as_the_original(kind):
+    """A deep copy or an unpickled filter takes its own robot's bank and steps as the original.
 
-    The filter passes views into its robot's Pinocchio data to its kernels; a
-    copy that kept copies of those views, not its own robot's, diverged.
+    The filters pass views into their robot's Pinocchio data to their kernels;
+    a copy that kept copies of those views, not its own robot's, diverged.
     """
     import copy
     import pickle
@@ -801,7 +802,7 @@ def test_push_imm_copies_and_pickles_carry_on_as_the_original():
         steps.append((u, z))
         u = law.eq.u - law.K @ (x - law.eq.x) if p else np.zeros(ROBOT.nu)
         x = ROBOT.step(x, u, p, HEAD)
-    imm = PushImm(ROBOT)
+    imm = PushImm(ROBOT) if kind == "imm" else Ekf(ROBOT)
     for u, z in steps[:50]:
         imm.step(u, z)
     copies = [copy.deepcopy(imm), pickle.loads(pickle.dumps(imm))]
@@ -813,11 +814,12 @@ def test_push_imm_copies_and_pickles_carry_on_as_the_original():
             np.testing.assert_array_equal(got.P_diag, want.P_diag)
             np.testing.assert_array_equal(other.covariance, imm.covariance)
     assert all(other.resets == imm.resets for other in copies)
-    old = imm.__getstate__()  # a state pickled before the bank kept its mixture's covariance
-    del old["_cov"]
-    restored = PushImm.__new__(PushImm)
-    restored.__setstate__(old)
-    np.testing.assert_array_equal(restored.covariance, imm.covariance)
+    if kind == "imm":
+        old = imm.__getstate__()  # a state pickled before the bank kept its mixture's covariance
+        del old["_cov"]
+        restored = PushImm.__new__(PushImm)
+        restored.__setstate__(old)
+        np.testing.assert_array_equal(restored.covariance, imm.covariance)
 
 
 def test_push_imm_covariance_is_the_mixtures():

@@ -446,13 +446,13 @@ def bank_force(robot, xs, u, p, r, f, jac):
 def test_filter_fast_paths_are_the_public_methods(name):
     """The filters' allocation-free paths against the public methods.
 
-    _step_fast bitwise; the bank's prediction (:meth:`Robot._bank_predict`,
-    every integrator; one Pinocchio call on a tree of copies, whose dense
-    products sum the same terms in another order) to 1e-12 of each row's
-    largest entry; _force_fast and the bank's force (the centre of mass in
-    closed form, not Pinocchio's centroidal derivatives) to 1e-12 as well
-    (measured 1.5e-13 on the three-link model). Including the errors: a
-    non-finite value or a push off the link raises the same ValueError.
+    The bank's prediction (:meth:`Robot._bank_predict`, every integrator; one
+    Pinocchio call on a tree of copies, whose dense products sum the same
+    terms in another order) to 1e-12 of each row's largest entry, at a bank of
+    one point (the EKF's) and of twelve (the IMM's); the bank's force (the
+    centre of mass in closed form, not Pinocchio's centroidal derivatives) to
+    1e-12 as well (measured 1.5e-13 on the three-link model). Including the
+    errors: a non-finite value or a push off the link raises the same ValueError.
     """
     robot = rb.Robot.from_urdf(bundled_urdf(name))
     nx, nu = robot.nx, robot.nu
@@ -460,12 +460,13 @@ def test_filter_fast_paths_are_the_public_methods(name):
     f, force_jac = np.empty(2), np.empty((2, nx + nu + 2))
     for x, u, p, r in random_points(robot, np.random.default_rng(5), 200):
         r = min(r, float(robot.lengths[robot.push_link]))
+        one = x[None], u, np.array([p]), np.array([r])
         d = robot.step_derivatives(x, u, p, r)
-        robot._step_fast(x, u, p, r, x_next, step_jac)
-        np.testing.assert_array_equal(x_next, d.x_next)
-        np.testing.assert_array_equal(step_jac, np.column_stack((d.fx, d.fu, d.fp, d.fr)))
+        bank_predict(robot, *one, "euler", x_next[None], step_jac[None])
+        assert_close_rows(x_next[None], d.x_next[None])
+        assert_close_rows(step_jac, np.column_stack((d.fx, d.fu, d.fp, d.fr)))
         a = robot.ankle_force_derivatives(x, u, p, r)
-        robot._force_fast(x, u, p, r, f, force_jac)
+        bank_force(robot, *one, f[None], force_jac[None])
         assert_close_rows(f[None], a.f[None])
         assert_close_rows(force_jac, np.column_stack((a.dx, a.du, a.dp, a.dr)))
     points = list(random_points(robot, np.random.default_rng(6), 12))
@@ -491,16 +492,6 @@ def test_filter_fast_paths_are_the_public_methods(name):
             fast(robot, bad, u, p, r, *extra, *got)
         with pytest.raises(ValueError, match="off the"):
             fast(robot, xs, u, p, r + 5.0, *extra, *got)
-    x, u = np.zeros(nx), np.zeros(nu)
-    for fast in ((robot._step_fast, x_next, step_jac), (robot._force_fast, f, force_jac)):
-        with pytest.raises(ValueError, match="not finite"):
-            fast[0](np.full(nx, math.nan), u, 0.0, 0.1, *fast[1:])
-        with pytest.raises(ValueError, match="not finite"):
-            fast[0](x, u, math.inf, 0.1, *fast[1:])
-        with pytest.raises(ValueError, match="off the"):
-            fast[0](x, u, 10.0, 5.0, *fast[1:])
-        with pytest.raises(ValueError, match="off the"):
-            fast[0](x, u, 10.0, -0.1, *fast[1:])
 
 
 def assert_close_rows(got, want, tol=1e-12):
