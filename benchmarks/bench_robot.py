@@ -1,5 +1,10 @@
 """Robot model timings: a discrete step, with its Jacobians, the RK4 prediction, the ankle force.
 
+And the simulated robot's control step (:class:`rt_balance.plant.SimulatedRobot`):
+ten RK4 substeps at 1 kHz with their fall checks, then the measurement, under
+the paper's 42 N head push held by an LQR on the true state (its
+matrix-vector product, about 2 us, is in the row).
+
 Run: python benchmarks/bench_robot.py
 """
 
@@ -7,6 +12,8 @@ import numpy as np
 from _timing import measure, table
 
 import rt_balance as rb
+from rt_balance.cost import Cost, lqr
+from rt_balance.plant import PushProfile, SimulatedRobot
 
 
 def main(runs: int = 20000) -> None:
@@ -27,6 +34,15 @@ def main(runs: int = 20000) -> None:
             measure(lambda: robot.ankle_force_derivatives(x, u, p, r), runs),
         ),
     ]
+    law = lqr(robot, robot.equilibrium(p, r), Cost.paper(robot))
+    sim = SimulatedRobot(robot, PushProfile.constant(p, r), x0=law.eq.x)
+    rows.append(
+        (
+            "simulated robot: one control step (10 substeps)",
+            measure(lambda: sim.apply(law.eq.u - law.K @ (sim.x - law.eq.x)), runs),
+        )
+    )
+    assert sim.fallen is None
     print(table(rows, "us", {"step + all Jacobians": "<= 20 us median"}))
 
 

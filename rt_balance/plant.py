@@ -10,12 +10,15 @@ with ``f`` the ankle force (:meth:`Robot.ankle_force`), ``u(-1) = 0`` and
 ``p(k), r(k)`` the push at time ``k T``. The noise is Gaussian with covariance
 ``diag(noise_std^2)``, the paper's ``T = diag(0.01^2)`` by default.
 
-The simulated robot integrates the same model as the controller's
-(:meth:`Robot.acceleration`) by RK4 at ``substeps / T`` (1 kHz by default) with
+The simulated robot integrates the same model as the controller's (ABA, as
+:meth:`Robot.acceleration`) by RK4 at ``substeps / T`` (1 kHz by default) with
 the torque held, rather than the controller's one semi-implicit Euler step: the
 controller never sees the exact discrete model it was designed on. A fall is
-checked at every substep with :meth:`Robot.fell` (a joint beyond its limit, the
-centre of pressure off the sole or the foot lifting).
+checked at every substep as :meth:`Robot.fell` does (a joint beyond its limit,
+the centre of pressure off the sole or the foot lifting). Compiled kernels
+around each of RK4's Pinocchio calls do the rest: written with the public
+methods, the simulator took 1.5 ms per control step, five times the
+controller's.
 
 A :class:`Backend` is whatever sits behind the loop: this simulator, a replayed
 log (:class:`ReplayBackend`) or, later, hardware.
@@ -29,9 +32,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import numba
 import numpy as np
+import pinocchio as pin
 
-from rt_balance.robot import Robot
+from rt_balance.robot import (
+    Robot,
+    _momentum_sum,
+    _rk4_point_kernel,
+    _torque_terms_kernel,
+    _world_segments,
+)
 
 __all__ = [
     "Backend",
@@ -124,6 +135,10 @@ class PushProfile:
         """An instantaneous push: the robot starts upright with velocities ``v0`` [rad/s]."""
         v = tuple(float(a) for a in v0)
         return cls((), v, name=f"impulse v0 = {', '.join(f'{a:g}' for a in v)} rad/s")
+
+    def steady(self, t0: float, t1: float) -> bool:
+        """Whether no pulse starts or ends in ``(t0, t1]`` [s]: the push is ``at(t0)`` all along."""
+        return not any(t0 < start <= t1 or t0 < end <= t1 for start, end, _, _ in self.pulses)
 
     def at(self, t: float) -> tuple[float, float]:
         """The push ``(p, r)`` [N, m] at time ``t`` [s]; ``(0, r)`` between pulses.
@@ -227,6 +242,14 @@ class SimulatedRobot:
             raise ValueError(f"initial velocity needs {robot.nv} values, got {len(self.push.v0)}.")
         for _, _, p, r in self.push.pulses:
             robot.check_push(p, r)
+        # The substeps' scratch: a stage's q, v, torque and push terms, RK4's rates.
+        n = robot.nq
+        self._scratch = (np.empty(n), np.empty(n), np.empty(n), np.empty((n, n + 2)))
+        self._scratch += (np.empty((4, robot.nx)),)
+        foot = robot.foot
+        edge = 1e-9 - self.tilt_tolerance  # margins this close to a fall get the exact check
+        self._fall_args = (robot._segments, robot._weight, foot.ankle_height, foot.heel, foot.toe)
+        self._fall_args += (edge, robot.q_lower, robot.q_upper)
         self.reset()
 
     # --------------------------------------------------------------- protocol
@@ -263,17 +286,25 @@ class SimulatedRobot:
         u = np.minimum(np.maximum(u, -robot.u_max), robot.u_max)
         h = self.T / self.substeps
         t = self.k * self.T
+        # The stages' push: one look-up when no pulse starts or ends within the
+        # step (by a margin that leaves the stage times' rounding to at()).
+        push = self.push.at(t) if self.push.steady(t, t + 1.001 * self.T) else None
         x = self.x
         for j in range(self.substeps):
-            ts = t + j * h
-            self._check_fall(x, u, ts)
-            x = self._rk4(x, u, ts, h)
+            x = self._substep(x, u, t + j * h, h, push)
         self.x = x
         self.k += 1
         self.u_prev = u
         # The end of the held interval: u(k) with the push just before (k+1) T (a
         # push that ends at (k+1) T meets u(k+1) at the next step's first check).
-        self._check_fall(x, u, self.k * self.T, math.nextafter(self.k * self.T, 0.0))
+        t = self.k * self.T
+        push_time = math.nextafter(t, 0.0)
+        if self._fallen is None:
+            p, r = self.push.at(push_time)
+            a = self._accelerations(x, u, p, r)
+            q, v = self._scratch[:2]
+            if a is None or _fall_kernel(q, v, a, u, p, self._fall_args):
+                self._check_fall(x, u, t, push_time)
         return self._measure()
 
     @property
@@ -299,26 +330,52 @@ class SimulatedRobot:
 
     # --------------------------------------------------------------- internals
 
-    def _rk4(self, x: np.ndarray, u: np.ndarray, t: float, h: float) -> np.ndarray:
-        """One RK4 step of ``(q, v)' = (v, a(q, v, u, p(t), r(t)))`` of length h."""
-        if not math.isfinite(sum(x.tolist())):
+    def _substep(
+        self, x: np.ndarray, u: np.ndarray, t: float, h: float, push: tuple[float, float] | None
+    ) -> np.ndarray:
+        """The fall check at ``(x, t)``, then one RK4 step of ``(q, v)' = (v, a(q, v, u, p, r))``.
+
+        Over ``[t, t + h]`` with the push of each stage's time (``push``: the
+        push ``(p, r)`` at every stage; None: looked up at each); returns the
+        next state (nx,). A non-finite state is kept as it is, and a step to
+        one marks the fall "diverged". The fall check is :func:`_fall_kernel`
+        on the first stage's accelerations, with :meth:`_check_fall`'s exact
+        verdict wherever it is near a fall.
+        """
+        robot, (q, v, tau, _, rates) = self.robot, self._scratch
+        chain, link = robot._chain, robot.push_link
+        p, r = push or self.push.at(t)
+        a = self._accelerations(x, u, p, r)
+        if a is None:
+            self._check_fall(x, u, t)
             return x
-        try:
-            p1, r1 = self.push.at(t)
-            p2, r2 = self.push.at(t + 0.5 * h)
-            p4, r4 = self.push.at(t + h)
-            k1 = self._deriv(x, u, p1, r1)
-            k2 = self._deriv(x + 0.5 * h * k1, u, p2, r2)
-            k3 = self._deriv(x + 0.5 * h * k2, u, p2, r2)
-            k4 = self._deriv(x + h * k3, u, p4, r4)
-        except ValueError:
+        near = self._fallen is None and _fall_kernel(q, v, a, u, p, self._fall_args)
+        x_next = np.empty(robot.nx)
+        for stage, c in ((1, 0.5), (2, 0.5), (3, 1.0)):
+            if push is None:
+                p, r = self.push.at(t + c * h)
+            _rk4_point_kernel(x, rates, stage, a, h, u, p, r, chain, link, q, v, tau, x_next)
+            a = pin.aba(robot.model, robot.data, q, v, tau)
+        _rk4_point_kernel(x, rates, 4, a, h, u, p, r, chain, link, q, v, tau, x_next)
+        if near:  # after the stages: the exact check calls ABA on the robot's data too
+            self._check_fall(x, u, t)
+        if not math.isfinite(sum(x_next.tolist())):
             self._mark_fall("the simulation diverged (non-finite state)", t)
             return x
-        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x_next
 
-    def _deriv(self, x: np.ndarray, u: np.ndarray, p: float, r: float) -> np.ndarray:
-        a = self.robot.acceleration(x, u, p, r)
-        return np.concatenate((x[self.robot.nq :], a))
+    def _accelerations(self, x: np.ndarray, u: np.ndarray, p: float, r: float) -> np.ndarray | None:
+        """ABA's accelerations (nv,) at ``x`` (nx,) under ``u`` and the push; None if not finite.
+
+        The point's ``q``, ``v`` and torque are left in the scratch, and the
+        accelerations are the robot's data (the next ABA call overwrites them).
+        """
+        robot, (q, v, tau, w, _) = self.robot, self._scratch
+        if not _torque_terms_kernel(
+            x, u, p, r, robot._chain, robot.push_link, robot._r_limit, q, v, tau, w
+        ):
+            return None
+        return pin.aba(robot.model, robot.data, q, v, tau)
 
     def _check_fall(
         self, x: np.ndarray, u: np.ndarray, t: float, push_time: float | None = None
@@ -350,11 +407,12 @@ class SimulatedRobot:
         """z(k) = (q(k), f(x(k), u(k-1), p(k), r(k)) + force_offset) + noise."""
         robot = self.robot
         p, r = self.push.at(self.k * self.T)
-        try:
-            f = robot.ankle_force(self.x, self.u_prev, p, r)
-        except ValueError:
-            f = np.full(2, math.nan)
-        z = np.concatenate((self.x[: robot.nq], f))
+        a = self._accelerations(self.x, self.u_prev, p, r)
+        z = np.full(self.nz, math.nan)
+        z[: robot.nq] = self.x[: robot.nq]
+        if a is not None:
+            q, v = self._scratch[:2]
+            z[robot.nq :] = _ankle_force_kernel(q, v, a, p, robot._segments, robot._weight)
         return z + self._offset + self._std * self._rng.standard_normal(self.nz)
 
 
@@ -409,3 +467,43 @@ class ReplayBackend:
     def done(self) -> bool:
         """True once every logged measurement has been handed out."""
         return len(self.commands) >= self.zs.shape[0] - 1
+
+
+@numba.njit(cache=True)
+def _fall_kernel(
+    q: np.ndarray, v: np.ndarray, a: np.ndarray, u: np.ndarray, p: float, limits: tuple
+) -> bool:
+    """Whether the point may have fallen: a joint beyond its limit or the foot near tilting.
+
+    At ``q``, ``v`` (nq,) with ABA's ``a`` (nv,) under the torque ``u``
+    (nu,) and the push ``p`` [N]: the ankle force in closed form (the robot's
+    ``_com_force_kernel``, without its Jacobian; Pinocchio's centre of mass
+    to about 1e-13), then :meth:`Robot.cop`'s centre of pressure and
+    :meth:`Robot.tilt_margin`'s distance to the nearer sole edge. ``limits``:
+    the robot's segments [kg m] and weight [N], the foot's ankle height, heel
+    and toe [m], the margin [m] below which the point counts as near a tilt
+    (``1e-9 - tilt_tolerance``), the joints' lower and upper limits (nq,) [rad].
+    """
+    segments, weight, ankle_height, heel, toe, edge, lower, upper = limits
+    for i in range(q.shape[0]):
+        if not lower[i] <= q[i] <= upper[i]:
+            return True
+    fx, fz = _ankle_force_kernel(q, v, a, p, segments, weight)
+    if not fz > 0.0:
+        return True
+    c = (u[0] - ankle_height * fx) / fz
+    return min(c - heel, toe - c) < edge
+
+
+@numba.njit(cache=True)
+def _ankle_force_kernel(
+    q: np.ndarray, v: np.ndarray, a: np.ndarray, p: float, segments: np.ndarray, weight: float
+) -> tuple[float, float]:
+    """:meth:`Robot.ankle_force` ``(f_x, f_z)`` [N] at ``q``, ``v`` (nq,) with ABA's ``a`` (nv,).
+
+    ``m a_com - (p, 0) + (0, weight)`` with the centre of mass's acceleration
+    in closed form (the robot's ``_world_segments``, ``_momentum_sum``;
+    ``segments`` (nq, 2) [kg m], ``weight`` [N]).
+    """
+    fx, fz = _momentum_sum(*_world_segments(q, v, a, segments))
+    return fx - p, fz + weight

@@ -31,6 +31,67 @@ def test_rk4_converges_at_fourth_order():
     assert np.abs(one_step(10, x0, u, push) - exact).max() < 1e-8
 
 
+@pytest.mark.parametrize("name", ["two_link", "three_link_human"])
+def test_substeps_are_rk4_of_the_public_model(name):
+    """The compiled substeps against RK4 written with :meth:`Robot.acceleration`.
+
+    Each stage takes the push at its own time: a pulse ending inside a substep
+    (at 4.5 ms, so the stages at 5 ms see no push) and one starting inside
+    another; the second control step has one push throughout (looked up once).
+    To 1e-12 of the state's largest entry over the two steps.
+    """
+    robot = rb.Robot.from_urdf(rb.robot.bundled_urdf(name))
+    nq = robot.nq
+    rng = np.random.default_rng(3)
+    push = PushProfile(((0.0, 0.0045, 30.0, 0.3), (0.0062, 1.0, -20.0, 0.2)))
+    for _ in range(5):
+        x0 = np.concatenate((0.1 * rng.standard_normal(nq), rng.standard_normal(nq)))
+        u = 10.0 * rng.standard_normal(robot.nu)
+        sim = SimulatedRobot(robot, push, noise_std=0.0, x0=x0, tilt_tolerance=1.0)
+        sim.reset()
+        sim.apply(u)
+        sim.apply(u)
+
+        def rate(s, t):
+            return np.concatenate((s[nq:], robot.acceleration(s, u, *push.at(t))))
+
+        x, h = x0.copy(), robot.T / sim.substeps
+        for j in range(2 * sim.substeps):
+            t = (j // sim.substeps) * robot.T + (j % sim.substeps) * h
+            k1 = rate(x, t)
+            k2 = rate(x + 0.5 * h * k1, t + 0.5 * h)
+            k3 = rate(x + 0.5 * h * k2, t + 0.5 * h)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + rate(x + h * k3, t + h))
+        assert np.abs(sim.x - x).max() <= 1e-12 * np.abs(x).max()
+
+
+def test_the_compiled_fall_screen_misses_no_fall():
+    """:func:`rt_balance.plant._fall_kernel` flags every point :meth:`Robot.fell` calls a fall.
+
+    Random points about the sole's edges and the joint limits. The screen may
+    flag a standing point within 1e-9 m of an edge (the exact check decides;
+    none of these is that near) and must never miss a fall: here it flags the
+    425 falls of the 2000 points and nothing else.
+    """
+    from rt_balance.plant import _fall_kernel
+
+    rng = np.random.default_rng(11)
+    sim = SimulatedRobot(ROBOT, noise_std=0.0)
+    flagged, falls = 0, 0
+    for _ in range(2000):
+        q = rng.uniform(ROBOT.q_lower - 0.05, ROBOT.q_upper + 0.05)
+        x = np.concatenate((q, rng.standard_normal(ROBOT.nv)))
+        u = rng.uniform(-ROBOT.u_max, ROBOT.u_max) * rng.choice([0.05, 0.3, 1.0])
+        p, r = rng.uniform(-80.0, 80.0), rng.uniform(0.0, HEAD)
+        a = ROBOT.acceleration(x, u, p, r)
+        flag = _fall_kernel(q, x[ROBOT.nq :], a, u, p, sim._fall_args)
+        fell = ROBOT.fell(x, u, p, r) is not None
+        assert flag or not fell, (x, u, p, r)
+        flagged += flag
+        falls += fell
+    assert falls > 200 and flagged == falls
+
+
 def test_fine_integration_is_close_to_the_controllers_discrete_model():
     x0 = np.array([0.05, 0.1, 0.2, -0.3])
     u = np.array([3.0, 5.0])
@@ -50,6 +111,8 @@ def test_push_profiles():
     assert [seq.at(t)[0] for t in (0.0, 1.99, 2.0, 3.99, 4.0, 50.0)] == [15, 15, 45, 45, 25, 25]
     late = PushProfile.pulse(10.0, 0.3, 1.0, start=1.0)
     assert late.at(0.5) == (0.0, 0.3) and late.at(1.5) == (10.0, 0.3)
+    assert late.steady(0.0, 0.99) and late.steady(1.0, 1.5) and late.steady(2.0, 9.0)
+    assert not late.steady(0.99, 1.0) and not late.steady(1.5, 2.0)
     imp = PushProfile.impulse((-0.5, 0.2))
     assert imp.at(0.0) == (0.0, 0.0)
     sim = SimulatedRobot(ROBOT, imp, noise_std=0.0)
