@@ -726,10 +726,13 @@ def prefetch_limits(requests: list[tuple[_Limits, float, int]], workers: int) ->
 
     The requests may belong to different models (each :class:`_Limits` its own);
     the limits are computed in worker processes and stored, in the cache too, by
-    this one.
+    this one, in the order given (put the slowest first). A limit already
+    found, or already given up, is left as it is.
     """
     todo = []
     for limits, r, sign in requests:
+        if (r, sign) in limits.values or limits.label(r, sign) in limits.missing:
+            continue
         cached = limits._from_cache(r, sign)
         if cached is None:
             todo.append((limits, r, sign))
@@ -829,6 +832,13 @@ def reproduce(
             },
         }
         plots = _Plots(robot, staging)
+        three_link_cfg = None
+        three_link_limits: list[_Limits] = []
+        if three_link:
+            from rt_balance import three_link as tl
+
+            three_link_cfg = tl.ThreeLinkConfig.for_run(cfg.quick)
+            three_link_limits = tl.head_limits(three_link_cfg, cfg.horizon, cache_limits)
         with stages.stage("library"):
             if library is None:
                 from rt_balance.library.store import TrajectoryLibrary
@@ -837,8 +847,8 @@ def reproduce(
             results["fig2"] = _library_summary(library)
             plots.regions(library, "fig02_regions.png")
 
-        def library_ctrl(use_truth: bool, law: str = "blend") -> Any:
-            return BalanceController(robot, library, use_truth=use_truth, law=law)
+        def library_ctrl(use_truth: bool) -> Any:
+            return BalanceController(robot, library, use_truth=use_truth)
 
         scenarios = {
             "fig4_8": (PushProfile.constant(42.0, robot.head), cfg.constant_duration),
@@ -870,10 +880,13 @@ def reproduce(
                 results[key] = entry
 
         with stages.stage("bisection limits: the largest recoverable pushes"):
-            limits.prefetch(
-                [(robot.head, 1), (robot.head, -1), (TORSO_R, 1), (TORSO_R, -1)],
-                workers=os.cpu_count() or 1,
-            )
+            pairs = ((robot.head, -1), (robot.head, 1), (TORSO_R, -1), (TORSO_R, 1))
+            ours = [(limits, r, sign) for r, sign in pairs]
+            theirs = [(lim, lim.robot.head, 1) for lim in three_link_limits]
+            # With the three-link section's, side by side, the slowest first
+            # (measured: 110, 110, 72, 68, 57 and 40 s).
+            requests = ours[:1] + theirs[:1] + ours[1:3] + theirs[1:] + ours[3:]
+            prefetch_limits(requests, workers=os.cpu_count() or 1)
             results["bisection_cache"] = {
                 "cached": limits.cached,
                 "computed_seconds": limits.computed,
@@ -890,7 +903,7 @@ def reproduce(
             )
         with stages.stage("fig17: library against optimal at r = 0.353 m"):
             results["fig17"] = _fig17(
-                robot, library, cfg, limits, targets, OptimalController, library_ctrl
+                robot, library, cfg, limits, targets, OptimalController, BalanceController
             )
             plots.fig17(results["fig17"], "fig17_cost.png")
         with stages.stage("a robot that is not its model: sensor offsets, mass errors"):
@@ -899,16 +912,15 @@ def reproduce(
             results["mismatch"] = mismatch_section(
                 robot, library, seeds=cfg.mismatch_seeds, duration=cfg.mismatch_duration
             )
-        if three_link:
+        if three_link_cfg is not None:
             with stages.stage("three-link human: limits, squat, library (issue 8)"):
-                from rt_balance import three_link as tl
-
                 section = tl.three_link_section(
-                    tl.ThreeLinkConfig.for_run(cfg.quick),
+                    three_link_cfg,
                     plots,
                     horizon=cfg.horizon,
                     seed=cfg.seed,
                     use_cache=cache_limits,
+                    limits=three_link_limits,
                 )
                 section["goals"] = tl.goals(section)
                 results["three_link"] = section
@@ -1057,11 +1069,15 @@ def _fig17(
     limits: _Limits,
     targets: _Targets,
     optimal: Any,
-    library_ctrl: Callable[..., Any],
+    balance: Any,
+    workers: int | None = None,
 ) -> dict[str, Any]:
-    """Costs of the library controller and of the optimal controller over a push grid."""
-    from rt_balance.trajopt.optimal import optimal_trajectory
+    """Costs of the library controller and of the optimal controller over a push grid.
 
+    ``optimal``, ``balance``: the optimal and the library controllers'
+    classes. The two directions run side by side (:func:`_fig17_chain`,
+    ``workers`` processes, default the machine's cores).
+    """
     pushes: list[float] = []
     bounds: dict[str, float | None] = {}
     ranges: dict[str, str] = {}
@@ -1075,20 +1091,17 @@ def _fig17(
             ranges[direction] = "bisection"
         n = cfg.fig17_points
         pushes += [sign * bound * cfg.fig17_fraction * (i + 1) / n for i in range(n)]
-    rows = []
-    x0 = np.zeros(robot.nx)
-    for sign in (-1, 1):
-        warm = None
-        for p in sorted((q for q in pushes if q * sign > 0), key=abs):
-            model = None
-            if warm is not None:
-                model = optimal_trajectory(robot, x0, (p, TORSO_R), cfg.horizon, warm_start=warm)
-            if model is None or not model.feasible:
-                model = optimal_trajectory(robot, x0, (p, TORSO_R), cfg.horizon)
-            if model.feasible:
-                warm = model
-            rows.append(_fig17_row(robot, cfg, targets, p, model, optimal, library_ctrl))
-    rows.sort(key=lambda row: row["p"])
+    chains = [sorted((p for p in pushes if p * sign > 0), key=abs) for sign in (-1, 1)]
+    jobs = [(robot, library, cfg, targets, chain, optimal, balance) for chain in chains if chain]
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    if workers > 1:
+        import concurrent.futures as cf
+
+        with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+            found = list(pool.map(_fig17_chain, *zip(*jobs, strict=True)))
+    else:
+        found = [_fig17_chain(*job) for job in jobs]
+    rows = sorted((row for chain in found for row in chain), key=lambda row: row["p"])
     out: dict[str, Any] = {"r": TORSO_R, "bisection": bounds, "range_from": ranges, "rows": rows}
     held = [row for row in rows if row["optimal"] is not None]
     out["optimal_falls"] = len(rows) - len(held)
@@ -1100,6 +1113,37 @@ def _fig17(
         out[f"{name}_mean_excess"] = _finite(float(np.mean(excess))) if excess else None
         out[f"{name}_max_excess"] = _finite(float(np.max(excess))) if excess else None
     return out
+
+
+def _fig17_chain(
+    robot: Robot,
+    library: Any,
+    cfg: ExperimentConfig,
+    targets: _Targets,
+    pushes: list[float],
+    optimal: Any,
+    balance: Any,
+) -> list[dict[str, Any]]:
+    """The rows of Fig. 17 (:func:`_fig17_row`) for ``pushes`` [N] of one sign, smallest first.
+
+    Each push's optimum is warm-started from the last feasible one. A
+    top-level function, so that a worker process can run it.
+    """
+    from rt_balance.trajopt.optimal import optimal_trajectory
+
+    rows = []
+    x0 = np.zeros(robot.nx)
+    warm = None
+    for p in pushes:
+        model = None
+        if warm is not None:
+            model = optimal_trajectory(robot, x0, (p, TORSO_R), cfg.horizon, warm_start=warm)
+        if model is None or not model.feasible:
+            model = optimal_trajectory(robot, x0, (p, TORSO_R), cfg.horizon)
+        if model.feasible:
+            warm = model
+        rows.append(_fig17_row(robot, library, cfg, targets, p, model, optimal, balance))
+    return rows
 
 
 _SEARCH_WITHOUT_LIMIT = 100.0
@@ -1126,12 +1170,13 @@ def _library_reach(library: Any, r: float, sign: int) -> float:
 
 def _fig17_row(
     robot: Robot,
+    library: Any,
     cfg: ExperimentConfig,
     targets: _Targets,
     p: float,
     model: Any,
     optimal: Any,
-    library_ctrl: Callable[..., Any],
+    balance: Any,
 ) -> dict[str, Any]:
     """One push of Fig. 17: the optimal and the library controllers on the simulated robot.
 
@@ -1147,9 +1192,9 @@ def _fig17_row(
     }
     runs = {
         "optimal": optimal(robot, horizon=cfg.horizon),
-        "library_truth": library_ctrl(True),
-        "library_nearest_truth": library_ctrl(True, "nearest"),
-        "library_ekf": library_ctrl(False),
+        "library_truth": balance(robot, library, use_truth=True),
+        "library_nearest_truth": balance(robot, library, use_truth=True, law="nearest"),
+        "library_ekf": balance(robot, library, use_truth=False),
     }
     for name, ctrl in runs.items():
         trace = simulate(robot, ctrl, push, cfg.horizon * robot.T, seed=cfg.seed, targets=targets)

@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from rt_balance.library.build import BuildSettings
 from rt_balance.library.store import TrajectoryLibrary
 from rt_balance.robot import Robot, bundled_urdf
 
+if TYPE_CHECKING:
+    from rt_balance.experiments import _Limits
+
 __all__ = [
     "BUILD_GOAL",
     "MODEL",
@@ -49,6 +52,7 @@ __all__ = [
     "YARDSTICK",
     "ThreeLinkConfig",
     "build_info",
+    "head_limits",
     "three_link_library",
     "three_link_section",
 ]
@@ -207,14 +211,14 @@ class ThreeLinkConfig:
         )
 
 
-def _limits(
-    robots: list[Robot], cfg: ThreeLinkConfig, horizon: int, use_cache: bool
-) -> dict[str, dict[str, Any]]:
-    """The forward head bisection limit of each model, found side by side.
+def head_limits(cfg: ThreeLinkConfig, horizon: int, use_cache: bool) -> list[_Limits]:
+    """The forward head bisection limits of the model and of its yardstick, not yet found.
 
-    Cached like the two-link ones (:class:`rt_balance.experiments._Limits`).
+    One :class:`rt_balance.experiments._Limits` for each (cached like the
+    two-link ones); ``limits.prefetch`` or the report's
+    :func:`rt_balance.experiments.prefetch_limits` finds them, beside others.
     """
-    from rt_balance.experiments import ExperimentConfig, _Limits, prefetch_limits
+    from rt_balance.experiments import ExperimentConfig, _Limits
 
     ecfg = replace(
         ExperimentConfig(),
@@ -222,20 +226,24 @@ def _limits(
         bisection_tol=cfg.bisection_tol,
         compute_limits=cfg.compute_limits,
     )
-    limits = [_Limits(robot, ecfg, use_cache=use_cache) for robot in robots]
-    prefetch_limits(
-        [(lim, robot.head, 1) for lim, robot in zip(limits, robots, strict=True)],
-        workers=os.cpu_count() or 1,
-    )
+    robots = (Robot.from_urdf(bundled_urdf(MODEL)), Robot.from_urdf(bundled_urdf(YARDSTICK)))
+    return [_Limits(robot, ecfg, use_cache=use_cache) for robot in robots]
+
+
+def _limits(limits: list[_Limits], cfg: ThreeLinkConfig) -> dict[str, dict[str, Any]]:
+    """Each model's forward head limit, the ones not found yet found side by side."""
+    from rt_balance.experiments import prefetch_limits
+
+    prefetch_limits([(lim, lim.robot.head, 1) for lim in limits], workers=os.cpu_count() or 1)
     return {
-        robot.name: {
-            "value": lim.get(robot.head, 1),
+        lim.robot.name: {
+            "value": lim.get(lim.robot.head, 1),
             "tol": cfg.bisection_tol,
             "cached": lim.cached,
             "computed_seconds": lim.computed,
             "missing": lim.missing,
         }
-        for lim, robot in zip(limits, robots, strict=True)
+        for lim in limits
     }
 
 
@@ -259,6 +267,7 @@ def three_link_section(
     seed: int = 0,
     use_cache: bool = True,
     library: TrajectoryLibrary | None = None,
+    limits: list[_Limits] | None = None,
 ) -> dict[str, Any]:
     """Run the three-link section; return its results (plots saved through ``plots``).
 
@@ -267,13 +276,14 @@ def three_link_section(
         horizon: Knots of the bisection limits' problems.
         seed: Seed of the sensor noise. use_cache: Cache the bisection limits.
         library: The three-link library (default: :func:`three_link_library`).
+        limits: :func:`head_limits` (default: made here), perhaps found already.
     """
     from rt_balance import squat
 
-    robot = Robot.from_urdf(bundled_urdf(MODEL))
-    twin = Robot.from_urdf(bundled_urdf(YARDSTICK))
+    limits = limits or head_limits(cfg, horizon, use_cache)
+    robot, twin = (lim.robot for lim in limits)
     out: dict[str, Any] = {"model": _model(robot), "yardstick": _model(twin)}
-    found = _limits([robot, twin], cfg, horizon, use_cache)
+    found = _limits(limits, cfg)
     out["bisection"] = {MODEL: found[robot.name], YARDSTICK: found[twin.name]}
     bound = out["bisection"][MODEL]["value"]
 

@@ -237,6 +237,23 @@ def test_quick_report_files_and_numbers(
     assert "## Beyond two links: the three-link human (issue 8)" in report
 
 
+def test_fig17_side_by_side_is_the_serial_one(
+    quick_report: tuple[Path, dict, list], small_library: TrajectoryLibrary, robot: Robot
+) -> None:
+    """Fig. 17's two directions in worker processes (the report's) give the rows of one process."""
+    from rt_balance.controllers import OptimalController
+    from rt_balance.experiments import ExperimentConfig, _fig17, _Limits, _Targets
+
+    cfg = ExperimentConfig.for_run(True)
+    targets = _Targets(robot, Cost.paper(robot))
+    limits = _Limits(robot, cfg)  # the report's: cached limits only, as in its run
+    classes = (OptimalController, BalanceController)
+    serial = _fig17(robot, small_library, cfg, limits, targets, *classes, workers=1)
+    side_by_side = quick_report[1]["fig17"]
+    assert len(serial["rows"]) == 2 and {row["p"] > 0 for row in serial["rows"]} == {True, False}
+    assert json.loads(json.dumps(serial)) == json.loads(json.dumps(side_by_side))
+
+
 def test_interrupted_report_leaves_the_old_one(
     tmp_path: Path, small_library: TrajectoryLibrary
 ) -> None:
