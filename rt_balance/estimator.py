@@ -376,9 +376,8 @@ class Ekf:
         self._predict_args = (steps, self._P, self._S, self._y, self.r_prior, self._r_var)
         self._predict_args += (s.r_prior_push, terms)
         self._update_args = (forces, self._y, self._P, self._T_base, self._c, self._usable)
-        self._update_args += (self._gate1,)
-        self._update_args += (self._gate_joint, self.r_max, self._limits, s.reinit_after)
-        self._update_args += (self._rejected, self._z_good)
+        self._update_args += (self._gate1, self._gate_joint, self.r_max, self._limits)
+        self._update_args += (s.reinit_after, self._rejected, self._z_good)
 
     def __getstate__(self) -> dict:
         """The filter without its robot's bank (views into Pinocchio's data, which a copy loses)."""
