@@ -80,7 +80,6 @@ def main(runs: int = 20000) -> None:
         return bank
 
     pinocchio = "  of which ABA's derivatives on the bank of {} (one Pinocchio call, twice a step)"
-    bank = bank_at(modes)
     rows = [
         ("EKF step (predict + update)", measure(replay(False), runs)),
         ("EKF step, one component dropped", measure(replay(True), runs // 4)),
@@ -97,8 +96,9 @@ def main(runs: int = 20000) -> None:
             "IMM step with RK4 prediction",
             measure(replay(False, lambda r: PushImm(r, RK4)), runs // 4),
         ),
-        (pinocchio.format(modes), measure(bank.derivatives, runs // 4)),
     ]
+    bank = bank_at(modes)  # after the IMM's replays, which leave their own points in it
+    rows.append((pinocchio.format(modes), measure(bank.derivatives, runs // 4)))
     for integrator in ("taylor", "taylor_mid", "rk4"):
         rows.append(
             (

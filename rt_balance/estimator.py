@@ -765,7 +765,10 @@ def _point_kernel(y: np.ndarray, u: np.ndarray, terms: tuple) -> bool:
     ``terms``: the robot's chain, pushed link, location limit and link length
     [m], then its bank of one's joint vectors and push terms
     (:meth:`Ekf._attach_bank`), as ``_torque_terms_kernel`` takes them. False
-    when the point fails its checks (a non-finite value).
+    when the point fails its checks (a non-finite value). The clamp matters
+    for ``y(k|k-1)`` only: ``y(k-1|k-1)``'s ``r`` is on the link already
+    (:meth:`Ekf.reset` checks it, the update projects onto it and a
+    re-initialisation clamps it).
     """
     chain, link, r_limit, r_max, q, v, tau, w = terms
     nx = y.shape[0] - 2

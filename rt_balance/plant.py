@@ -247,9 +247,8 @@ class SimulatedRobot:
         self._scratch = (np.empty(n), np.empty(n), np.empty(n), np.empty((n, n + 2)))
         self._scratch += (np.empty((4, robot.nx)),)
         foot = robot.foot
-        edge = 1e-9 - self.tilt_tolerance  # margins this close to a fall get the exact check
         self._fall_args = (robot._segments, robot._weight, foot.ankle_height, foot.heel, foot.toe)
-        self._fall_args += (edge, robot.q_lower, robot.q_upper)
+        self._fall_args += (robot.q_lower, robot.q_upper)
         self.reset()
 
     # --------------------------------------------------------------- protocol
@@ -303,7 +302,7 @@ class SimulatedRobot:
             p, r = self.push.at(push_time)
             a = self._accelerations(x, u, p, r)
             q, v = self._scratch[:2]
-            if a is None or _fall_kernel(q, v, a, u, p, self._fall_args):
+            if a is None or _fall_kernel(q, v, a, u, p, self._edge(), self._fall_args):
                 self._check_fall(x, u, t, push_time)
         return self._measure()
 
@@ -349,7 +348,7 @@ class SimulatedRobot:
         if a is None:
             self._check_fall(x, u, t)
             return x
-        near = self._fallen is None and _fall_kernel(q, v, a, u, p, self._fall_args)
+        near = self._fallen is None and _fall_kernel(q, v, a, u, p, self._edge(), self._fall_args)
         x_next = np.empty(robot.nx)
         for stage, c in ((1, 0.5), (2, 0.5), (3, 1.0)):
             if push is None:
@@ -363,6 +362,10 @@ class SimulatedRobot:
             self._mark_fall("the simulation diverged (non-finite state)", t)
             return x
         return x_next
+
+    def _edge(self) -> float:
+        """The tilt margin [m] under which :func:`_fall_kernel` defers to the exact check."""
+        return 1e-9 - self.tilt_tolerance
 
     def _accelerations(self, x: np.ndarray, u: np.ndarray, p: float, r: float) -> np.ndarray | None:
         """ABA's accelerations (nv,) at ``x`` (nx,) under ``u`` and the push; None if not finite.
@@ -471,7 +474,7 @@ class ReplayBackend:
 
 @numba.njit(cache=True)
 def _fall_kernel(
-    q: np.ndarray, v: np.ndarray, a: np.ndarray, u: np.ndarray, p: float, limits: tuple
+    q: np.ndarray, v: np.ndarray, a: np.ndarray, u: np.ndarray, p: float, edge: float, limits: tuple
 ) -> bool:
     """Whether the point may have fallen: a joint beyond its limit or the foot near tilting.
 
@@ -479,12 +482,12 @@ def _fall_kernel(
     (nu,) and the push ``p`` [N]: the ankle force in closed form (the robot's
     ``_com_force_kernel``, without its Jacobian; Pinocchio's centre of mass
     to about 1e-13), then :meth:`Robot.cop`'s centre of pressure and
-    :meth:`Robot.tilt_margin`'s distance to the nearer sole edge. ``limits``:
-    the robot's segments [kg m] and weight [N], the foot's ankle height, heel
-    and toe [m], the margin [m] below which the point counts as near a tilt
-    (``1e-9 - tilt_tolerance``), the joints' lower and upper limits (nq,) [rad].
+    :meth:`Robot.tilt_margin`'s distance to the nearer sole edge, near a tilt
+    below ``edge`` [m] (``1e-9 - tilt_tolerance``). ``limits``: the robot's
+    segments [kg m] and weight [N], the foot's ankle height, heel and toe [m],
+    the joints' lower and upper limits (nq,) [rad].
     """
-    segments, weight, ankle_height, heel, toe, edge, lower, upper = limits
+    segments, weight, ankle_height, heel, toe, lower, upper = limits
     for i in range(q.shape[0]):
         if not lower[i] <= q[i] <= upper[i]:
             return True

@@ -84,7 +84,7 @@ def test_the_compiled_fall_screen_misses_no_fall():
         u = rng.uniform(-ROBOT.u_max, ROBOT.u_max) * rng.choice([0.05, 0.3, 1.0])
         p, r = rng.uniform(-80.0, 80.0), rng.uniform(0.0, HEAD)
         a = ROBOT.acceleration(x, u, p, r)
-        flag = _fall_kernel(q, x[ROBOT.nq :], a, u, p, sim._fall_args)
+        flag = _fall_kernel(q, x[ROBOT.nq :], a, u, p, sim._edge(), sim._fall_args)
         fell = ROBOT.fell(x, u, p, r) is not None
         assert flag or not fell, (x, u, p, r)
         flagged += flag
@@ -245,6 +245,11 @@ def test_tilt_tolerance_forgives_only_small_cop_excursions():
         sim.reset()
         sim.apply(u)
         assert (sim.fallen is not None) is falls
+    sim = SimulatedRobot(ROBOT, PushProfile(), noise_std=0.0, tilt_tolerance=0.003)
+    sim.tilt_tolerance = 0.0  # the tolerance of the moment, not of the construction
+    sim.reset()
+    sim.apply(u)
+    assert sim.fallen is not None
     sim = SimulatedRobot(ROBOT, PushProfile(), noise_std=0.0, tilt_tolerance=0.003)
     sim.reset()
     sim.apply(np.array([ROBOT.u_max[0], 0.0]))  # 2 mm is not 50 N m
