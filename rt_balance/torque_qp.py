@@ -872,7 +872,9 @@ def _least_violation(
     start = np.clip(u_des, -u_max, u_max)
     best, best_s = start, float(np.max(A @ start - b))
     rows = _subsets(G.shape[0], nu + 1)
-    rows = rows[~(np.abs(np.linalg.det(G[rows])) < 1e-12)]
+    with np.errstate(divide="ignore", invalid="ignore"):  # singular subsets are expected
+        det = np.linalg.det(G[rows])
+    rows = rows[np.abs(det) >= 1e-12]  # a NaN determinant drops its subset too
     if rows.shape[0]:
         v = np.linalg.solve(G[rows], h[rows][..., None])[..., 0]
         better = np.all(v @ G.T <= h + 1e-9, axis=1) & (v[:, -1] < best_s)
