@@ -36,13 +36,7 @@ import numba
 import numpy as np
 import pinocchio as pin
 
-from rt_balance.robot import (
-    Robot,
-    _momentum_sum,
-    _rk4_point_kernel,
-    _torque_terms_kernel,
-    _world_segments,
-)
+from rt_balance.robot import Robot, _momentum_rate, _rk4_point_kernel, _torque_terms_kernel
 
 __all__ = [
     "Backend",
@@ -505,8 +499,8 @@ def _ankle_force_kernel(
     """:meth:`Robot.ankle_force` ``(f_x, f_z)`` [N] at ``q``, ``v`` (nq,) with ABA's ``a`` (nv,).
 
     ``m a_com - (p, 0) + (0, weight)`` with the centre of mass's acceleration
-    in closed form (the robot's ``_world_segments``, ``_momentum_sum``;
-    ``segments`` (nq, 2) [kg m], ``weight`` [N]).
+    in closed form (the robot's ``_momentum_rate``; ``segments`` (nq, 2) [kg m],
+    ``weight`` [N]).
     """
-    fx, fz = _momentum_sum(*_world_segments(q, v, a, segments))
+    fx, fz = _momentum_rate(q, v, a, segments)
     return fx - p, fz + weight
